@@ -1,0 +1,32 @@
+# Two entry points for a fresh machine: `make run` (the main job) and `make test` (the tests).
+# Each creates .venv/ at the repository root if it is missing and installs what it needs.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: run test lint bench venv clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install -e '.[ros,test]'
+	rm -f $(VENV)/.installed-*
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/bsr-simulate --trajectory pool_square --controller improved
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check src test bench launch
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) bench/mpc_step.py
+
+clean:
+	rm -rf $(VENV)

@@ -1,0 +1,143 @@
+"""Surge/yaw dynamics and planar kinematics of the BSR (Eq. 7-12) and an RK4 integrator.
+
+State ``x = [x, y, theta, u, r]``: position [m] and heading [rad] in the ``pool`` frame
+(yaw counter-clockwise from the pool's x axis), surge speed [m/s] and yaw rate [rad/s] in
+``base_link``. Input ``tau = [Fu, Fr]``: surge force [N] and yaw moment [N*m].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .params import ModelParams
+
+__all__ = [
+    "ModelDivergence",
+    "drag",
+    "f",
+    "integrate",
+    "rk4_step",
+    "surge_drag",
+    "yaw_drag",
+]
+
+
+class ModelDivergence(RuntimeError):
+    """The simulated state left the model's validity envelope or became non-finite."""
+
+
+def surge_drag(u: float | NDArray, p: ModelParams) -> float | NDArray:
+    """Surge drag ``b2 u + b3_eff u|u|`` [N] for surge speed ``u`` [m/s]."""
+    return p.b2 * u + p.b3_eff * u * np.abs(u)
+
+
+def yaw_drag(r: float | NDArray, p: ModelParams) -> float | NDArray:
+    """Yaw drag moment ``a2 r + a3_eff r|r|`` [N*m] for yaw rate ``r`` [rad/s]."""
+    return p.a2 * r + p.a3_eff * r * np.abs(r)
+
+
+def drag(v: ArrayLike, p: ModelParams) -> NDArray:
+    """Drag vector ``D(v) v`` = [surge drag, yaw drag] for ``v = [u, r]``."""
+    u, r = np.asarray(v, dtype=float)
+    return np.array([surge_drag(u, p), yaw_drag(r, p)])
+
+
+def f(x: ArrayLike, tau: ArrayLike, p: ModelParams) -> NDArray:
+    """Continuous-time dynamics ``dx/dt = f(x, tau)`` of Eq. (12).
+
+    Parameters
+    ----------
+    x : array_like, shape (5,)
+        State ``[x, y, theta, u, r]`` (m, m, rad, m/s, rad/s).
+    tau : array_like, shape (2,)
+        Input ``[Fu, Fr]`` (N, N*m).
+    p : ModelParams
+        Model.
+
+    Returns
+    -------
+    ndarray, shape (5,)
+        ``[u cos(theta), u sin(theta), r, (Fu - Du)/b1, (Fr - Dr)/a1]``.
+    """
+    _, _, th, u, r = x
+    fu, fr = tau
+    return np.array(
+        [
+            u * math.cos(th),
+            u * math.sin(th),
+            r,
+            (fu - (p.b2 * u + p.b3_eff * u * abs(u))) / p.b1,
+            (fr - (p.a2 * r + p.a3_eff * r * abs(r))) / p.a1,
+        ]
+    )
+
+
+def _f_tuple(th: float, u: float, r: float, fu: float, fr: float, p: ModelParams,
+             b3: float, a3: float) -> tuple[float, float, float, float, float]:
+    return (
+        u * math.cos(th),
+        u * math.sin(th),
+        r,
+        (fu - (p.b2 * u + b3 * u * abs(u))) / p.b1,
+        (fr - (p.a2 * r + a3 * r * abs(r))) / p.a1,
+    )
+
+
+def rk4_step(x: ArrayLike, tau: ArrayLike, dt: float, p: ModelParams,
+             substeps: int = 10) -> NDArray:
+    """Advance the state by ``dt`` [s] with ``tau`` held constant (classic RK4, substeps).
+
+    The yaw mode's time constant is ``a1/a2`` (about 17 ms), so the substep should stay
+    well below 40 ms; the default 10 substeps of T = 50 ms give 5 ms.
+    """
+    X, Y, th, u, r = (float(v) for v in x)
+    fu, fr = float(tau[0]), float(tau[1])
+    b3, a3 = p.b3_eff, p.a3_eff
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = _f_tuple(th, u, r, fu, fr, p, b3, a3)
+        k2 = _f_tuple(th + 0.5 * h * k1[2], u + 0.5 * h * k1[3], r + 0.5 * h * k1[4],
+                      fu, fr, p, b3, a3)
+        k3 = _f_tuple(th + 0.5 * h * k2[2], u + 0.5 * h * k2[3], r + 0.5 * h * k2[4],
+                      fu, fr, p, b3, a3)
+        k4 = _f_tuple(th + h * k3[2], u + h * k3[3], r + h * k3[4], fu, fr, p, b3, a3)
+        X += h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        Y += h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        th += h / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        u += h / 6.0 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        r += h / 6.0 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+    return np.array([X, Y, th, u, r])
+
+
+def check_state(x: NDArray, p: ModelParams, t: float | None = None) -> None:
+    """Raise :class:`ModelDivergence` if ``x`` is non-finite or outside the envelope."""
+    when = f" at t = {t:.2f} s" if t is not None else ""
+    if not np.all(np.isfinite(x)):
+        raise ModelDivergence(f"state became non-finite{when}: {x}")
+    env = p.envelope()
+    if abs(x[3]) > env.u_valid:
+        raise ModelDivergence(
+            f"surge speed {x[3]:.3f} m/s left the model's validity envelope (|u| <= "
+            f"{env.u_valid:.3f} m/s, drag '{p.drag}'){when}: the speed runs away"
+        )
+
+
+def integrate(x0: ArrayLike, taus: ArrayLike, dt: float, p: ModelParams,
+              substeps: int = 10) -> NDArray:
+    """Simulate a sequence of held inputs; returns states, shape (N+1, 5).
+
+    Raises
+    ------
+    ModelDivergence
+        As soon as the state leaves the validity envelope.
+    """
+    taus = np.atleast_2d(np.asarray(taus, dtype=float))
+    out = np.empty((taus.shape[0] + 1, 5))
+    out[0] = np.asarray(x0, dtype=float)
+    for k, tau in enumerate(taus):
+        out[k + 1] = rk4_step(out[k], tau, dt, p, substeps)
+        check_state(out[k + 1], p, (k + 1) * dt)
+    return out

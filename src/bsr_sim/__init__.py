@@ -1,0 +1,1 @@
+"""bsr_sim package."""
