@@ -1,0 +1,117 @@
+"""The ``main()`` every BSR node uses (Jazzy pattern), with one-line startup errors.
+
+::
+
+    def main(args=None):
+        run(SimNode, args)
+
+:func:`run` initialises rclpy, builds the node, prints ``"<node>: ready"`` on stdout (the
+line :func:`bsr_ros.procs.ProcessGroup.wait_ready` waits for) and spins until Ctrl-C /
+SIGTERM / an external shutdown, or until a callback raises :class:`NodeExit`.
+
+Exit status: 0 after a shutdown request or ``NodeExit(0)``; 2 when the node cannot start
+(a :class:`bsr_model.config.ConfigError` or any other error while parsing the arguments or
+building the node), with one line ``<node>: <message>`` on stderr; the ``NodeExit`` code
+otherwise (1 for runtime failures such as a model divergence, with its line on stderr).
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from bsr_model.config import ConfigError
+
+from .procs import EXIT_CONFIG, EXIT_FAILURE, ready_line
+
+__all__ = ["EXIT_CONFIG", "EXIT_FAILURE", "NodeExit", "run"]
+
+
+class NodeExit(Exception):  # noqa: N818 - a control-flow signal, not an error
+    """Raise from a callback to end :func:`run` with ``code`` and a one-line ``message``.
+
+    Parameters
+    ----------
+    code : int
+        Process exit status (0 = completed run).
+    message : str
+        Printed as ``<node>: <message>`` (stdout for 0, stderr otherwise).
+    """
+
+    def __init__(self, code: int = 0, message: str = "") -> None:
+        super().__init__(message)
+        self.code = int(code)
+        self.message = message
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _label(node_factory: Callable[..., Any], name: str | None) -> str:
+    return (name or getattr(node_factory, "NODE_NAME", None)
+            or getattr(node_factory, "__name__", None) or "node")
+
+
+def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
+        name: str | None = None) -> None:
+    """Run one node until shutdown, then exit the process (never returns).
+
+    Parameters
+    ----------
+    node_factory : callable
+        Builds the ``rclpy.node.Node`` (after ``rclpy.init``), e.g. the node class.
+    args : sequence of str, optional
+        Command line for ``rclpy.init`` (default ``sys.argv``).
+    name : str, optional
+        Node name used in error lines before the node exists (default: the factory's
+        ``NODE_NAME`` attribute, else its ``__name__``).
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    label = _label(node_factory, name)
+    try:
+        rclpy.init(args=args)
+    except Exception as exc:  # rcl refuses the command line or a params file
+        print(f"{label}: {_one_line(exc)}", file=sys.stderr, flush=True)
+        sys.exit(EXIT_CONFIG)
+
+    node = None
+    code = 0
+    try:
+        try:
+            node = node_factory()
+        except ConfigError as exc:
+            print(f"{label}: {_one_line(exc)}", file=sys.stderr, flush=True)
+            code = EXIT_CONFIG
+            return
+        except Exception as exc:
+            print(f"{label}: cannot start: {_one_line(f'{type(exc).__name__}: {exc}')}",
+                  file=sys.stderr, flush=True)
+            code = EXIT_CONFIG
+            return
+        label = node.get_name()
+        print(ready_line(label), flush=True)
+        try:
+            rclpy.spin(node)
+        except NodeExit as done:
+            code = done.code
+            if done.message:
+                print(f"{label}: {_one_line(done.message)}",
+                      file=sys.stdout if code == 0 else sys.stderr, flush=True)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            code = 0
+        except Exception as exc:
+            traceback.print_exc()
+            print(f"{label}: crashed: {_one_line(f'{type(exc).__name__}: {exc}')}",
+                  file=sys.stderr, flush=True)
+            code = EXIT_FAILURE
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        sys.stdout.flush()
+        sys.exit(code)
