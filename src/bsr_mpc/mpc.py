@@ -1,0 +1,505 @@
+"""Improved MPC (Hou et al. 2020, Eq. 18-29) and the traditional MPC (Eq. 17), solved with OSQP.
+
+Formulation
+-----------
+Prediction model: the nonlinear model (Eq. 12) linearized along a nominal trajectory
+``(xbar_k, taubar_k)``, ``k = 0..Np-1``, and discretized by exact zero-order hold::
+
+    x_{k+1} = xbar_{k+1} + A_k (x_k - xbar_k) + B_k (tau_k - taubar_k)
+
+Three choices of nominal (``linearization``):
+
+``"shooting"`` (default)
+    One real-time iteration in multiple-shooting form: the nominal states are the previous
+    step's predicted states shifted by one sample, with the measured state as the first
+    node, and the nominal inputs are the shifted previous plan; each node's defect
+    ``F(xbar_k, taubar_k) - xbar_{k+1}`` (nonlinear exponential-Euler step) enters the
+    condensed prediction, so the prediction is still the nonlinear model's to first order.
+``"rollout"``
+    The nominal is a single nonlinear rollout of the shifted previous plan from the measured
+    state. With the literal drag the held input of the tail (k >= Nc) above the 1.2 N drag
+    peak makes that rollout run away, the linearization about it is then meaningless, and on
+    Case I the closed loop diverged at t = 1.9 s (measured; see the tests). The shooting
+    form keeps the nominal where the previous QP, with its speed cap, planned it to be.
+``"reference"``
+    The reference itself, as the paper does (Eq. 13-16); with the literal drag it diverges.
+
+The paper's forward Euler (``discretization = "euler"``) stays available for comparison.
+
+Improved MPC (``incremental = True``): the state is augmented with the previous input (Eq. 18-22)
+and the decision variables are the increments ``dtau_0..dtau_{Nc-1}`` plus one slack ``eps``;
+inputs are held after Nc. Cost (Eq. 23)::
+
+    J = sum_{k=1}^{Np} |x_k - x_d,k|_Q^2 + sum_{j=0}^{Nc-1} |dtau_j|_R^2 + rho eps^2
+
+Hard constraints: ``|dtau_j| <= dtau_max`` (Eq. 24) and ``|tau_{-1} + sum_{i<=j} dtau_i| <=
+tau_max`` (Eq. 25-27). In the paper's Eq. (28) the slack relaxes no constraint, so it is always
+zero; here it softens the *state* constraints, which keeps the QP feasible from any state:
+
+* the surge-speed cap ``|u_k| <= u_cap + s_u eps`` (inside the literal model's envelope,
+  whose drag vanishes near 1.0 m/s), and
+* optionally the pool walls ``m <= x_k <= L - m + s_w eps`` (likewise for y and the lower walls).
+
+``eps`` is dimensionless: one unit is ``s_u`` = 1 cm/s of speed or ``s_w`` = 1 cm of position, so
+with rho = 10 a 1 cm/s violation costs as much as a 3 m position error held for one sample, and
+the caps hold (checked in the tests).
+
+Traditional MPC (``incremental = False``): the decision variables are the inputs
+``tau_0..tau_{Nc-1}`` themselves with ``|tau| <= tau_max``, cost ``|tau_j - tau_d,j|_R^2`` in
+place of the increment term, and no increment limit.
+
+Solver: the condensed QP (31 variables for Nc = 15) is set up once with a fixed sparsity
+pattern; each step only ``update(q, l, u, Px, Ax)`` and a warm start. Only ``status ==
+"solved"`` is acted on; otherwise the controller applies the shifted previous plan for up to
+``fallback_steps`` steps, then ramps to zero thrust within the increment limits, and says so.
+OSQP's solution is feasible to its tolerance only, so the applied input is projected onto the
+exact limits (to 1e-12).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from bsr_model.config import Param, validate
+from bsr_model.linearization import discretize_euler, discretize_zoh, exp_euler_step
+from bsr_model.params import ModelParams
+
+from .base import StepInfo, wrap_angle
+from .trajectories import POOL_LENGTH_M, POOL_WIDTH_M, Trajectory
+
+__all__ = ["MPC_PARAMS", "LtvMpc", "MpcSettings", "improved_mpc", "traditional_mpc"]
+
+MPC_PARAMS: tuple[Param, ...] = (
+    Param("mpc.np", 25, "prediction horizon Np [samples]", kind="int", lo=1, hi=200),
+    Param("mpc.nc", 15, "control horizon Nc [samples] (<= Np)", kind="int", lo=1, hi=200),
+    Param("mpc.q", [1.0, 1.0, 1.0, 1.0, 1.0], "state error weights Q, order [x, y, theta, u, r]",
+          kind="float_list", lo=0.0, hi=1e6, length=5),
+    Param("mpc.r", [5.0, 5.0], "input weights R, order [Fu, Fr] (on the increment for the "
+          "improved MPC, on tau - tau_d for the traditional MPC)", kind="float_list", lo=0.0,
+          hi=1e6, length=2),
+    Param("mpc.rho", 10.0, "slack weight rho [1/unit^2]", lo=1e-6, hi=1e9),
+    Param("mpc.linearization", "shooting", "linearize about the rollout of the shifted previous "
+          "plan (rollout), about the shifted previous prediction with defects (shooting), or "
+          "about the reference (reference, as the paper)", kind="str",
+          choices=("rollout", "shooting", "reference")),
+    Param("mpc.discretization", "zoh", "exact zero-order hold (zoh) or the paper's forward "
+          "Euler (euler)", kind="str", choices=("zoh", "euler")),
+    Param("mpc.u_cap", 0.8, "soft surge-speed cap |u| [m/s]", lo=0.01, hi=5.0),
+    Param("mpc.slack_speed_scale", 0.01, "speed violation per slack unit [m/s]", lo=1e-6, hi=1.0),
+    Param("mpc.pool_walls", False, "softly keep the predicted positions inside the pool walls",
+          kind="bool"),
+    Param("mpc.pool_length", POOL_LENGTH_M, "pool extent along x [m]", lo=0.1, hi=1000.0),
+    Param("mpc.pool_width", POOL_WIDTH_M, "pool extent along y [m]", lo=0.1, hi=1000.0),
+    Param("mpc.wall_margin", 0.1, "distance kept from the walls [m]", lo=0.0, hi=10.0),
+    Param("mpc.slack_wall_scale", 0.01, "position violation per slack unit [m]", lo=1e-6, hi=1.0),
+    Param("mpc.max_iter", 200, "OSQP iteration limit per solve", kind="int", lo=1, hi=100000),
+    Param("mpc.eps_abs", 1e-3, "OSQP absolute tolerance", lo=1e-12, hi=1.0),
+    Param("mpc.eps_rel", 1e-3, "OSQP relative tolerance", lo=0.0, hi=1.0),
+    Param("mpc.osqp_rho", 1.0, "OSQP initial ADMM step size rho", lo=1e-6, hi=1e6),
+    Param("mpc.osqp_scaling", 0, "OSQP Ruiz scaling iterations (the QP is pre-scaled)",
+          kind="int", lo=0, hi=100),
+    Param("mpc.polish", True, "OSQP solution polishing (exact active set after ADMM)",
+          kind="bool"),
+    Param("mpc.time_limit_s", 0.0, "OSQP time limit per solve [s] (0 = none)", lo=0.0, hi=10.0),
+    Param("mpc.fallback_steps", 5, "steps of the shifted previous plan after a failed solve "
+          "before ramping to zero thrust", kind="int", lo=0, hi=1000),
+)
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    """Frozen MPC tuning; defaults are the paper's (Sec. 4: T = 0.05 s, Np = 25, Nc = 15,
+    Q = I, R = 5 I, rho = 10)."""
+
+    np: int = 25
+    nc: int = 15
+    q: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)
+    r: tuple[float, ...] = (5.0, 5.0)
+    rho: float = 10.0
+    linearization: str = "shooting"
+    discretization: str = "zoh"
+    u_cap: float = 0.8
+    slack_speed_scale: float = 0.01
+    pool_walls: bool = False
+    pool_length: float = POOL_LENGTH_M
+    pool_width: float = POOL_WIDTH_M
+    wall_margin: float = 0.1
+    slack_wall_scale: float = 0.01
+    max_iter: int = 200
+    eps_abs: float = 1e-3
+    eps_rel: float = 1e-3
+    osqp_rho: float = 1.0
+    osqp_scaling: int = 0
+    polish: bool = True
+    time_limit_s: float = 0.0
+    fallback_steps: int = 5
+
+    def __post_init__(self) -> None:
+        flat = {f"mpc.{k}": (list(v) if isinstance(v, tuple) else v)
+                for k, v in self.__dict__.items()}
+        validate(MPC_PARAMS, flat, where="MpcSettings")
+        if self.nc > self.np:
+            raise ValueError(f"mpc.nc = {self.nc} must not exceed mpc.np = {self.np}")
+        if 2 * self.wall_margin >= min(self.pool_length, self.pool_width):
+            raise ValueError("mpc.wall_margin leaves no room inside the pool")
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], where: str = "") -> MpcSettings:
+        """Build from dotted names (``mpc.np`` ...); other prefixes are ignored."""
+        mine = {k: v for k, v in values.items() if k.startswith("mpc.")}
+        checked = validate(MPC_PARAMS, mine, where=where)
+        out = cls(**{k[4:]: v for k, v in checked.items()})
+        return out
+
+
+def _phi(lam: float, T: float) -> tuple[float, float, float, float]:
+    """Scalar phi_0..phi_3 (see :func:`bsr_model.linearization.phi_functions`)."""
+    z = max(lam * T, -700.0)
+    lam = z / T
+    if abs(z) < 0.2:
+        s1 = s2 = s3 = 0.0
+        t1, t2, t3 = 1.0, 0.5, 1.0 / 6.0
+        for k in range(12):
+            s1 += t1
+            s2 += t2
+            s3 += t3
+            t1 *= -z / (k + 2)
+            t2 *= -z / (k + 3)
+            t3 *= -z / (k + 4)
+        return math.exp(-z), T * s1, T * T * s2, T**3 * s3
+    p0 = math.exp(-z)
+    p1 = -math.expm1(-z) / lam
+    p2 = (T - p1) / lam
+    return p0, p1, p2, (0.5 * T * T - p2) / lam
+
+
+class LtvMpc:
+    """Linear-time-varying MPC on the BSR model with OSQP (improved or traditional).
+
+    Parameters
+    ----------
+    model : ModelParams
+        Prediction model and limits.
+    settings : MpcSettings
+        Tuning.
+    incremental : bool
+        True for the improved MPC (increments as decision variables, increment limits),
+        False for the traditional MPC.
+    """
+
+    def __init__(self, model: ModelParams, settings: MpcSettings | None = None,
+                 incremental: bool = True) -> None:
+        self.p = model
+        self.s = settings or MpcSettings()
+        self.incremental = incremental
+        s = self.s
+        self.N, self.M = s.np, s.nc
+        self.nz = 2 * self.M + 1
+        self._tau_max = np.array(model.tau_max)
+        self._dtau_max = np.array(model.dtau_max)
+        self._qdiag = np.tile(np.array(s.q), self.N)
+        # decision variables are scaled to about [-1, 1]: z = D zhat
+        self._dvec = np.tile(self._dtau_max if incremental else self._tau_max, self.M)
+        self._rdiag = np.tile(np.array(s.r), self.M) * self._dvec**2
+        self._build_structure()
+        self.reset()
+
+    # ------------------------------------------------------------------ setup
+    def _build_structure(self) -> None:
+        N, M, nz = self.N, self.M, self.nz
+        rows: list[NDArray] = []
+        # (a) box on the decision inputs: increments (improved) or inputs (traditional)
+        rows.append(np.hstack([np.eye(2 * M), np.zeros((2 * M, 1))]))
+        # (b) input box through the cumulative sum (improved only)
+        S = np.kron(np.tril(np.ones((M, M))), np.eye(2)) * self._dvec[None, :]
+        self._S = S
+        if self.incremental:
+            rows.append(np.hstack([S, np.zeros((2 * M, 1))]))
+        self._n_fixed = sum(r.shape[0] for r in rows)
+        # (c) speed cap, two one-sided rows per step; (d) walls, four per step
+        n_soft = 2 * N + (4 * N if self.s.pool_walls else 0)
+        pattern_soft = np.ones((n_soft, nz))
+        # (e) eps >= 0
+        eps_row = np.zeros((1, nz))
+        eps_row[0, -1] = 1.0
+        fixed = np.vstack(rows)
+        self._fixed = fixed
+        self._n_soft = n_soft
+        pattern = np.vstack([fixed != 0, pattern_soft != 0, eps_row != 0])
+        self._m = pattern.shape[0]
+        self._A_mask = pattern
+        # CSC data order = column-major walk over the pattern
+        self._A_idx = np.nonzero(pattern.T)
+        Pmask = np.triu(np.ones((nz, nz), dtype=bool))
+        self._P_idx = np.nonzero(Pmask.T)
+        self._Adense = np.zeros((self._m, nz))
+        self._Adense[: fixed.shape[0]] = fixed
+        self._Adense[-1, -1] = 1.0
+        # soft rows' slack column coefficients
+        su, sw = self.s.slack_speed_scale, self.s.slack_wall_scale
+        eps_col = [-su] * N + [su] * N
+        if self.s.pool_walls:
+            eps_col += [-sw] * N + [sw] * N + [-sw] * N + [sw] * N
+        self._eps_col = np.array(eps_col)
+        r0, r1 = fixed.shape[0], fixed.shape[0] + n_soft
+        self._soft = slice(r0, r1)
+        self._Adense[self._soft, -1] = self._eps_col
+        # placeholder matrices with the full pattern (values set on the first update)
+        A0 = sp.csc_matrix(self._A_mask.astype(float))
+        P0 = sp.csc_matrix(np.triu(np.ones((nz, nz))))
+        self._solver = osqp.OSQP()
+        settings: dict[str, Any] = dict(
+            verbose=False, warm_starting=True, polishing=self.s.polish,
+            max_iter=self.s.max_iter, eps_abs=self.s.eps_abs, eps_rel=self.s.eps_rel,
+            check_termination=5, adaptive_rho=True, rho=self.s.osqp_rho,
+            scaling=self.s.osqp_scaling,
+        )
+        if self.s.time_limit_s > 0:
+            settings["time_limit"] = self.s.time_limit_s
+        inf = np.full(self._m, np.inf)
+        self._solver.setup(P=P0, q=np.zeros(nz), A=A0, l=-inf, u=inf, **settings)
+
+    def reset(self, tau_prev: ArrayLike | None = None) -> None:
+        """Forget the plan; the previous input becomes ``tau_prev`` (default zero)."""
+        self.tau_prev = np.zeros(2) if tau_prev is None else self._project(np.asarray(
+            tau_prev, dtype=float), None)
+        self.plan = np.tile(self.tau_prev, (self.N, 1))  # inputs tau_0..tau_{Np-1}
+        self._z_prev: NDArray | None = None
+        self._y_prev: NDArray | None = None
+        self._fallback_count = 0
+        self._pred_prev: NDArray | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _project(self, tau: NDArray, prev: NDArray | None) -> NDArray:
+        out = np.clip(tau, -self._tau_max, self._tau_max)
+        if prev is not None and self.incremental:
+            out = np.clip(out, prev - self._dtau_max, prev + self._dtau_max)
+            out = np.clip(out, -self._tau_max, self._tau_max)
+        return out
+
+    def _rollout(self, x0: NDArray, taus: NDArray) -> NDArray:
+        """Nonlinear nominal rollout by exponential Euler (exact for the linear part)."""
+        p, T = self.p, self.p.T
+        b3, a3 = p.b3_eff, p.a3_eff
+        X, Y, th, u, r = (float(v) for v in x0)
+        u_lim = min(self.p.envelope().u_valid, 10.0)
+        out = np.empty((self.N + 1, 5))
+        out[0] = x0
+        for k in range(self.N):
+            fu, fr = taus[k, 0], taus[k, 1]
+            alpha = (p.b2 + 2.0 * b3 * abs(u)) / p.b1
+            beta = (p.a2 + 2.0 * a3 * abs(r)) / p.a1
+            _, pa1, pa2, _ = _phi(alpha, T)
+            _, pb1, pb2, pb3 = _phi(beta, T)
+            gu = (fu - (p.b2 * u + b3 * u * abs(u))) / p.b1
+            gr = (fr - (p.a2 * r + a3 * r * abs(r))) / p.a1
+            c, s_ = math.cos(th), math.sin(th)
+            X += T * u * c - u * s_ * (0.5 * T * T * r + pb3 * gr) + c * pa2 * gu
+            Y += T * u * s_ + u * c * (0.5 * T * T * r + pb3 * gr) + s_ * pa2 * gu
+            th += T * r + pb2 * gr
+            u = min(max(u + pa1 * gu, -u_lim), u_lim)
+            r += pb1 * gr
+            out[k + 1] = (X, Y, th, u, r)
+        return out
+
+    # ------------------------------------------------------------------ step
+    def step(self, t: float, x: ArrayLike, reference: Trajectory) -> tuple[NDArray, StepInfo]:
+        """One control step.
+
+        Parameters
+        ----------
+        t : float
+            Time since the reference started [s].
+        x : array_like, shape (5,)
+            Current state ``[x, y, theta, u, r]``.
+        reference : Trajectory
+            The reference.
+
+        Returns
+        -------
+        tau : ndarray, shape (2,)
+            ``[Fu, Fr]`` to apply now [N, N*m]; finite and within the limits.
+        info : StepInfo
+        """
+        t_start = time.perf_counter()
+        x = np.asarray(x, dtype=float)
+        if x.shape != (5,) or not np.all(np.isfinite(x)) or not math.isfinite(t):
+            return self._fallback("invalid_state", t_start, 0, 0.0)
+        p, N, M = self.p, self.N, self.M
+        xd, taud = reference.sample(t + p.T * np.arange(0, N + 1), p)
+        x = x.copy()
+        x[2] = xd[0, 2] + wrap_angle(x[2] - xd[0, 2])
+        # nominal trajectory
+        defect = None
+        if self.s.linearization == "rollout":
+            tau_nom = np.vstack([self.plan[1:], self.plan[-1:]])
+            xbar = self._rollout(x, tau_nom)
+            dx0 = np.zeros(5)
+        elif self.s.linearization == "shooting":
+            tau_nom = np.vstack([self.plan[1:], self.plan[-1:]])
+            if self._pred_prev is None:
+                xbar = self._rollout(x, tau_nom)
+            else:
+                xbar = np.empty((N + 1, 5))
+                xbar[0] = x
+                xbar[1:N] = self._pred_prev[1:]
+                xbar[1:N, 2] = xbar[0, 2] + np.unwrap(xbar[1:N, 2] - xbar[0, 2])
+            dx0 = np.zeros(5)
+        else:
+            tau_nom = taud[:N]
+            xbar = xd.copy()
+            dx0 = x - xd[0]
+        lin_pts = xbar[:N]
+        if self.s.discretization == "zoh":
+            Ad, Bd, G = discretize_zoh(lin_pts, p)
+            if self.s.linearization == "shooting" and self._pred_prev is not None:
+                nxt = exp_euler_step(lin_pts, tau_nom, G, p)
+                xbar[N] = nxt[-1]
+                defect = nxt - xbar[1:]
+        else:
+            AB = [discretize_euler(xi, p) for xi in lin_pts]
+            Ad = np.array([a for a, _ in AB])
+            Bd = np.array([b for _, b in AB])
+        # condensing: dx_k = Theta_k z + w_k, k = 1..N
+        nz2 = 2 * M
+        Theta = np.zeros((N, 5, nz2))
+        w = np.zeros((N, 5))
+        Th = np.zeros((5, nz2))
+        wk = dx0
+        off = self.tau_prev - tau_nom if self.incremental else -tau_nom
+        for k in range(N):
+            Th = Ad[k] @ Th
+            j = min(k, M - 1)
+            if self.incremental:
+                Th[:, : 2 * (j + 1)] += np.tile(Bd[k], (1, j + 1))
+            else:
+                Th[:, 2 * j: 2 * j + 2] += Bd[k]
+            wk = Ad[k] @ wk + Bd[k] @ off[k]
+            if defect is not None:
+                wk = wk + defect[k]
+            Theta[k] = Th
+            w[k] = wk
+        free = xbar[1:] + w
+        err = (free - xd[1:]).reshape(-1)
+        Theta *= self._dvec
+        Tf = Theta.reshape(5 * N, nz2)
+        QT = self._qdiag[:, None] * Tf
+        H = Tf.T @ QT
+        H[np.diag_indices(nz2)] += self._rdiag
+        g = QT.T @ err
+        if not self.incremental:
+            g -= self._rdiag * taud[:M].reshape(-1) / self._dvec
+        Pd = np.zeros((self.nz, self.nz))
+        Pd[:nz2, :nz2] = 2.0 * H
+        Pd[-1, -1] = 2.0 * self.s.rho
+        q = np.zeros(self.nz)
+        q[:nz2] = 2.0 * g
+        # constraints
+        A = self._Adense
+        lo = np.empty(self._m)
+        hi = np.empty(self._m)
+        if self.incremental:
+            tm = np.tile(self._tau_max, M)
+            lo[:nz2], hi[:nz2] = -1.0, 1.0
+            tp = np.tile(self.tau_prev, M)
+            lo[nz2:2 * nz2], hi[nz2:2 * nz2] = -tm - tp, tm - tp
+        else:
+            lo[:nz2], hi[:nz2] = -1.0, 1.0
+        r0 = self._n_fixed
+        cap = self.s.u_cap
+        Tu = Theta[:, 3, :]
+        A[r0: r0 + N, :nz2] = Tu
+        A[r0 + N: r0 + 2 * N, :nz2] = Tu
+        lo[r0: r0 + N], hi[r0: r0 + N] = -np.inf, cap - free[:, 3]
+        lo[r0 + N: r0 + 2 * N], hi[r0 + N: r0 + 2 * N] = -cap - free[:, 3], np.inf
+        if self.s.pool_walls:
+            m_ = self.s.wall_margin
+            bounds = ((0, m_, self.s.pool_length - m_), (1, m_, self.s.pool_width - m_))
+            rr = r0 + 2 * N
+            for axis, lo_b, hi_b in bounds:
+                Tax = Theta[:, axis, :]
+                A[rr: rr + N, :nz2] = Tax
+                lo[rr: rr + N], hi[rr: rr + N] = -np.inf, hi_b - free[:, axis]
+                A[rr + N: rr + 2 * N, :nz2] = Tax
+                lo[rr + N: rr + 2 * N], hi[rr + N: rr + 2 * N] = lo_b - free[:, axis], np.inf
+                rr += 2 * N
+        lo[-1], hi[-1] = 0.0, np.inf
+        t_qp = time.perf_counter()
+        solver = self._solver
+        solver.update(q=q, l=lo, u=hi, Px=Pd.T[self._P_idx[1], self._P_idx[0]],
+                      Ax=A.T[self._A_idx])
+        if self._z_prev is not None:
+            if self._y_prev is not None:
+                solver.warm_start(x=self._z_prev, y=self._y_prev)
+            else:
+                solver.warm_start(x=self._z_prev)
+        res = solver.solve()
+        qp_s = time.perf_counter() - t_qp
+        status = res.info.status
+        if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
+            self._z_prev = None
+            self._y_prev = None
+            return self._fallback(status, t_start, int(res.info.iter), qp_s)
+        z = res.x
+        # shift the solution for the next warm start
+        zs = np.concatenate([z[2:nz2], z[nz2 - 2: nz2], z[-1:]])
+        if self.incremental:
+            zs[nz2 - 2: nz2] = 0.0
+        self._z_prev, self._y_prev = zs, res.y
+        dz = (z[:nz2] * self._dvec).reshape(M, 2)
+        if self.incremental:
+            taus = self.tau_prev + np.cumsum(dz, axis=0)
+        else:
+            taus = dz.copy()
+        plan = np.vstack([taus, np.tile(taus[-1], (N - M, 1))])
+        tau_raw = plan[0]
+        tau = self._project(tau_raw, self.tau_prev)
+        clipped = bool(np.any(np.abs(tau - tau_raw) > 1e-12))
+        plan[0] = tau
+        pred = xbar[1:] + (Tf @ z[:nz2]).reshape(N, 5) + w
+        self.plan = plan
+        self.tau_prev = tau
+        self._pred_prev = pred
+        self._fallback_count = 0
+        info = StepInfo(status=status, applied="solution", iterations=int(res.info.iter),
+                        slack=float(max(z[-1], 0.0)),
+                        compute_s=time.perf_counter() - t_start, qp_s=qp_s,
+                        predicted=pred, clipped=clipped)
+        return tau, info
+
+    def _fallback(self, status: str, t_start: float, iters: int, qp_s: float
+                  ) -> tuple[NDArray, StepInfo]:
+        """Never apply a failed solve: shifted previous plan, then a ramp to zero thrust."""
+        if self._fallback_count < self.s.fallback_steps and status != "invalid_state":
+            self.plan = np.vstack([self.plan[1:], self.plan[-1:]])
+            tau = self._project(self.plan[0], self.tau_prev)
+            applied = "fallback_plan"
+        else:
+            target = np.zeros(2)
+            tau = self._project(target, self.tau_prev)
+            self.plan = np.tile(tau, (self.N, 1))
+            applied = "fallback_neutral"
+        self._pred_prev = None
+        self._fallback_count += 1
+        self.tau_prev = tau
+        return tau, StepInfo(status=status, applied=applied, iterations=iters,
+                             compute_s=time.perf_counter() - t_start, qp_s=qp_s)
+
+
+def improved_mpc(model: ModelParams, settings: MpcSettings | None = None) -> LtvMpc:
+    """The paper's improved MPC (incremental input, increment limits, slack)."""
+    return LtvMpc(model, settings, incremental=True)
+
+
+def traditional_mpc(model: ModelParams, settings: MpcSettings | None = None) -> LtvMpc:
+    """The paper's traditional MPC (inputs as decision variables, no increment limits)."""
+    return LtvMpc(model, settings, incremental=False)
