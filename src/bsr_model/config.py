@@ -76,7 +76,8 @@ class Param:
                 raise ConfigError(f"{tag}parameter '{self.name}' must be a string, got {value!r}")
             if self.choices is not None and value not in self.choices:
                 raise ConfigError(
-                    f"{tag}parameter '{self.name}' must be one of {list(self.choices)}, got {value!r}"
+                    f"{tag}parameter '{self.name}' must be one of {list(self.choices)}, "
+                    f"got {value!r}"
                 )
         elif k in ("float_list", "str_list"):
             if not isinstance(value, (list, tuple)):

@@ -59,6 +59,8 @@ exact limits (to 1e-12).
 from __future__ import annotations
 
 import math
+import os
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -93,7 +95,7 @@ MPC_PARAMS: tuple[Param, ...] = (
           choices=("rollout", "shooting", "reference")),
     Param("mpc.discretization", "zoh", "exact zero-order hold (zoh) or the paper's forward "
           "Euler (euler)", kind="str", choices=("zoh", "euler")),
-    Param("mpc.u_cap", 0.8, "soft surge-speed cap |u| [m/s]", lo=0.01, hi=5.0),
+    Param("mpc.u_cap", 0.85, "soft surge-speed cap |u| [m/s]", lo=0.01, hi=5.0),
     Param("mpc.slack_speed_scale", 0.01, "speed violation per slack unit [m/s]", lo=1e-6, hi=1.0),
     Param("mpc.pool_walls", False, "softly keep the predicted positions inside the pool walls",
           kind="bool"),
@@ -101,11 +103,11 @@ MPC_PARAMS: tuple[Param, ...] = (
     Param("mpc.pool_width", POOL_WIDTH_M, "pool extent along y [m]", lo=0.1, hi=1000.0),
     Param("mpc.wall_margin", 0.1, "distance kept from the walls [m]", lo=0.0, hi=10.0),
     Param("mpc.slack_wall_scale", 0.01, "position violation per slack unit [m]", lo=1e-6, hi=1.0),
-    Param("mpc.max_iter", 200, "OSQP iteration limit per solve", kind="int", lo=1, hi=100000),
+    Param("mpc.max_iter", 1000, "OSQP iteration limit per solve", kind="int", lo=1, hi=100000),
     Param("mpc.eps_abs", 1e-3, "OSQP absolute tolerance", lo=1e-12, hi=1.0),
     Param("mpc.eps_rel", 1e-3, "OSQP relative tolerance", lo=0.0, hi=1.0),
     Param("mpc.osqp_rho", 1.0, "OSQP initial ADMM step size rho", lo=1e-6, hi=1e6),
-    Param("mpc.osqp_scaling", 0, "OSQP Ruiz scaling iterations (the QP is pre-scaled)",
+    Param("mpc.osqp_scaling", 10, "OSQP Ruiz scaling iterations",
           kind="int", lo=0, hi=100),
     Param("mpc.polish", True, "OSQP solution polishing (exact active set after ADMM)",
           kind="bool"),
@@ -127,18 +129,18 @@ class MpcSettings:
     rho: float = 10.0
     linearization: str = "shooting"
     discretization: str = "zoh"
-    u_cap: float = 0.8
+    u_cap: float = 0.85
     slack_speed_scale: float = 0.01
     pool_walls: bool = False
     pool_length: float = POOL_LENGTH_M
     pool_width: float = POOL_WIDTH_M
     wall_margin: float = 0.1
     slack_wall_scale: float = 0.01
-    max_iter: int = 200
+    max_iter: int = 1000
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
     osqp_rho: float = 1.0
-    osqp_scaling: int = 0
+    osqp_scaling: int = 10
     polish: bool = True
     time_limit_s: float = 0.0
     fallback_steps: int = 5
@@ -159,6 +161,27 @@ class MpcSettings:
         checked = validate(MPC_PARAMS, mine, where=where)
         out = cls(**{k[4:]: v for k, v in checked.items()})
         return out
+
+
+class _QuietStdout:
+    """Silence C-level writes to fd 1 during a solve (OSQP's polish prints a notice there,
+    which would corrupt machine-readable output such as ``--json``)."""
+
+    _devnull: int | None = None
+
+    def __enter__(self) -> None:
+        if _QuietStdout._devnull is None:
+            _QuietStdout._devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            sys.stdout.flush()
+        except (OSError, ValueError):
+            pass
+        self._saved = os.dup(1)
+        os.dup2(_QuietStdout._devnull, 1)
+
+    def __exit__(self, *exc: object) -> None:
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
 
 
 def _phi(lam: float, T: float) -> tuple[float, float, float, float]:
@@ -442,7 +465,11 @@ class LtvMpc:
                 solver.warm_start(x=self._z_prev, y=self._y_prev)
             else:
                 solver.warm_start(x=self._z_prev)
-        res = solver.solve()
+        if self.s.polish:
+            with _QuietStdout():
+                res = solver.solve()
+        else:
+            res = solver.solve()
         qp_s = time.perf_counter() - t_qp
         status = res.info.status
         if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):

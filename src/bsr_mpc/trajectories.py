@@ -352,7 +352,7 @@ def make_trajectory(name: str, speed: float | None = None,
     - ``paper_square`` (Eq. 31): 17.5 m square from (0, 3) clockwise at 0.5 m/s, 140 s,
       x0 = [0, 4, pi/4, 0, 0].
     - ``pool_line``: (0.5, 1.0) -> (3.0, 1.0) m, x0 = [0.45, 1.0, 35 deg, 0, 0] (paper Sec. 5.2).
-    - ``pool_square``: 1.9 m square counter-clockwise from (1.0, 0.25) m, x0 = [1.0, 0.25,
+    - ``pool_square``: 2.0 m square counter-clockwise from (1.0, 0.25) m, x0 = [1.0, 0.25,
       -140 deg, 0, 0] (paper Sec. 5.2); three heading changes, as in the experiment.
     - ``circle``: radius 0.8 m about the pool centre; ``figure8``: 2.4 m x 0.8 m lemniscate.
     """
@@ -370,7 +370,7 @@ def make_trajectory(name: str, speed: float | None = None,
         return PolylineTrajectory("pool_line", [0.0, L / v], [(0.5, 1.0), (3.0, 1.0)],
                                   x0=[0.45, 1.0, math.radians(35.0), 0.0, 0.0], in_pool=True)
     if name == "pool_square":
-        return _square("pool_square", (1.0, 0.25), 1.9, v,
+        return _square("pool_square", (1.0, 0.25), 2.0, v,
                        x0=[1.0, 0.25, math.radians(-140.0), 0.0, 0.0], in_pool=True)
     if name == "circle":
         return _circle(v)
