@@ -33,12 +33,14 @@ def test_matches_rk4_exactly_without_disturbances():
     for _ in range(200):
         thrusts = rng.uniform(-0.3, 0.3, 4)
         sim.make_step(thrusts)
-        x = rk4_step(x, hand_wrench(thrusts), p.T, p, substeps=7)
+        tau = sim.ground_truth().tau
+        np.testing.assert_allclose(tau, hand_wrench(thrusts), rtol=0, atol=1e-15)
+        x = rk4_step(x, tau, p.T, p, substeps=7)
         np.testing.assert_array_equal(sim.state, x)
     assert sim.k == 200
     assert sim.t == pytest.approx(10.0, abs=1e-12)
     gt = sim.ground_truth()
-    assert gt.k == 200 and np.allclose(gt.tau, hand_wrench(thrusts), atol=1e-15)
+    assert gt.k == 200 and gt.t == sim.t
     # the IMU without noise reads the true (wrapped) yaw and yaw rate
     yaw, rate = sim.imu()
     assert yaw == pytest.approx(wrap_angle(x[2]), abs=1e-12)
