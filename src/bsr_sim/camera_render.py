@@ -1,0 +1,221 @@
+"""Synthetic top-down image of the pool and the robot's marker, seen through the camera model.
+
+The image is **mono8** (``uint8``, shape ``(height, width)``): the detector works on grey
+levels, one channel is a third of the bytes on the ``camera/image_raw`` topic, and nothing in
+the scene needs colour.
+
+Scene (grey levels from :class:`RenderSettings`):
+
+* the deck around the pool; the pool walls, as the band between the floor outline (z = 0) and
+  the rim (z = ``POOL_DEPTH_M``); the floor, with dark lane lines along x;
+* the robot seen from above: a dark disc of ``robot_radius_m`` on the marker plane, carrying the
+  marker of :class:`bsr_localization.detection.MarkerGeometry` (a bright disc with a dark hole
+  ``hole_offset_m`` ahead of its centre).
+
+Every outline is sampled densely in ``pool``, projected with
+:meth:`bsr_localization.camera.CameraModel.project` (``cv2.projectPoints`` with the full
+``plumb_bob`` distortion) and filled with anti-aliased ``cv2.fillPoly`` at 1/16 px precision, so
+straight pool edges come out curved exactly as the lens bends them and the marker's outline is
+its true distorted image (the distortion map is a diffeomorphism over the field, so the image
+of a disc is the region bounded by the image of its circle).
+
+Speed: the static scene is drawn (and blurred) once. Per frame only a patch around the robot is
+redrawn and blurred, then seeded Gaussian pixel noise is added as a random window of a noise
+field drawn once at construction (independent noise for every frame would cost about 15 ms at
+1024 x 768 with numpy; the shifted window gives a different pattern at the marker each frame).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from bsr_localization.camera import POOL_DEPTH_M, POOL_LENGTH_M, POOL_WIDTH_M, CameraModel
+from bsr_localization.detection import MarkerGeometry
+from bsr_model.config import Param, validate
+
+__all__ = ["RENDER_PARAMS", "RenderSettings", "TopDownRenderer"]
+
+#: Declared renderer parameters.
+RENDER_PARAMS: tuple[Param, ...] = (
+    Param("render.noise_std", 2.0, "1-sigma Gaussian pixel noise [grey levels]", lo=0.0,
+          hi=100.0),
+    Param("render.blur_sigma_px", 0.6, "Gaussian blur sigma (optics, focus) [px]; 0 disables",
+          lo=0.0, hi=10.0),
+    Param("render.robot_radius_m", 0.15, "radius of the robot's dark top disc around the "
+          "marker [m]", lo=0.0, hi=1.0),
+    Param("render.lane_lines", True, "draw dark lane lines along x on the floor", kind="bool"),
+    Param("render.deck_level", 90, "grey level of the deck outside the pool", kind="int",
+          lo=0, hi=255),
+    Param("render.wall_level", 125, "grey level of the pool walls", kind="int", lo=0, hi=255),
+    Param("render.floor_level", 65, "grey level of the pool floor", kind="int", lo=0, hi=255),
+    Param("render.lane_level", 35, "grey level of the lane lines", kind="int", lo=0, hi=255),
+    Param("render.robot_level", 30, "grey level of the robot's top and the marker's hole",
+          kind="int", lo=0, hi=255),
+    Param("render.marker_level", 235, "grey level of the marker disc", kind="int", lo=0,
+          hi=255),
+)
+
+_CIRCLE_VERTICES = 128
+_EDGE_SAMPLES = 200
+_SHIFT = 4  # fillPoly fractional bits: 1/16 px
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Frozen renderer settings (``render.*``; see :data:`RENDER_PARAMS`)."""
+
+    noise_std: float = 2.0
+    blur_sigma_px: float = 0.6
+    robot_radius_m: float = 0.15
+    lane_lines: bool = True
+    deck_level: int = 90
+    wall_level: int = 125
+    floor_level: int = 65
+    lane_level: int = 35
+    robot_level: int = 30
+    marker_level: int = 235
+
+    def __post_init__(self) -> None:
+        flat = {"render." + f.name: getattr(self, f.name) for f in fields(self)}
+        for name, value in validate(RENDER_PARAMS, flat, where="RenderSettings").items():
+            object.__setattr__(self, name.split(".", 1)[1], value)
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], where: str = "") -> RenderSettings:
+        """Build from dotted names (``render.*``); other keys are ignored."""
+        mine = {k: v for k, v in values.items() if k.startswith("render.")}
+        checked = validate(RENDER_PARAMS, mine, where=where)
+        return cls(**{k.split(".", 1)[1]: v for k, v in checked.items()})
+
+
+def _circle(cx: float, cy: float, r: float, z: float, n: int = _CIRCLE_VERTICES) -> NDArray:
+    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full(n, z)])
+
+
+def _rectangle(x0: float, y0: float, x1: float, y1: float, z: float,
+               n: int = _EDGE_SAMPLES) -> NDArray:
+    s = np.linspace(0.0, 1.0, n, endpoint=False)
+    one = np.ones_like(s)
+    xs = np.concatenate([x0 + (x1 - x0) * s, x1 * one, x1 + (x0 - x1) * s, x0 * one])
+    ys = np.concatenate([y0 * one, y0 + (y1 - y0) * s, y1 * one, y1 + (y0 - y1) * s])
+    return np.column_stack([xs, ys, np.full(xs.size, z)])
+
+
+class TopDownRenderer:
+    """Render the global camera's view of the pool with the robot at a given pose.
+
+    Parameters
+    ----------
+    camera : CameraModel
+        The camera (its image size is the output size).
+    marker : MarkerGeometry, optional
+        Marker on the robot's top.
+    settings : RenderSettings, optional
+        Scene, noise and blur.
+    seed : int, optional
+        Seed of the pixel noise (``None``: fresh entropy).
+    """
+
+    def __init__(self, camera: CameraModel, marker: MarkerGeometry | None = None,
+                 settings: RenderSettings | None = None, seed: int | None = None) -> None:
+        self.camera = camera
+        self.marker = marker or MarkerGeometry()
+        self.settings = settings or RenderSettings()
+        self._rng = np.random.default_rng(seed)
+        h, w = camera.height, camera.width
+        s = self.settings
+        raw = np.full((h, w), s.deck_level, np.uint8)
+        self._fill(raw, _rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, POOL_DEPTH_M),
+                   s.wall_level)
+        self._fill(raw, _rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, 0.0), s.floor_level)
+        if s.lane_lines:
+            half = 0.025
+            for y in (0.625, 1.25, 1.875):
+                self._fill(raw, _rectangle(0.3, y - half, POOL_LENGTH_M - 0.3, y + half, 0.0),
+                           s.lane_level)
+        self._raw = raw
+        self._margin = int(math.ceil(4.0 * s.blur_sigma_px)) + 2 if s.blur_sigma_px > 0 else 0
+        self._background = self._blur(raw)
+        self._noise: NDArray | None = None
+        if s.noise_std > 0:
+            field = self._rng.normal(0.0, s.noise_std, (2 * h, 2 * w))
+            self._noise = np.clip(np.rint(field), -255, 255).astype(np.int16)
+
+    # ------------------------------------------------------------------ drawing
+    def _fill(self, img: NDArray, outline_pool: NDArray, level: int,
+              offset: tuple[int, int] = (0, 0)) -> None:
+        px = self.camera.project(outline_pool)
+        px = px[np.all(np.isfinite(px), axis=1)]
+        if px.shape[0] < 3:
+            return
+        lim = 8.0 * max(self.camera.width, self.camera.height)
+        px = np.clip(px - np.asarray(offset, float), -lim, lim)
+        pts = np.rint(px * (1 << _SHIFT)).astype(np.int32)
+        cv2.fillPoly(img, [pts.reshape(-1, 1, 2)], int(level), cv2.LINE_AA, _SHIFT)
+
+    def _blur(self, img: NDArray) -> NDArray:
+        if self.settings.blur_sigma_px <= 0:
+            return img.copy()
+        return cv2.GaussianBlur(img, (0, 0), self.settings.blur_sigma_px,
+                                borderType=cv2.BORDER_REPLICATE)
+
+    def render(self, pose: ArrayLike, noise: bool = True) -> NDArray:
+        """One frame with the robot at ``pose``.
+
+        Parameters
+        ----------
+        pose : array_like, shape (3,)
+            ``[x, y, theta]`` of the robot (marker centre) in ``pool`` [m, m, rad].
+        noise : bool
+            Add the configured pixel noise (``False`` for a noise-free frame).
+
+        Returns
+        -------
+        ndarray, shape (height, width), uint8
+            mono8 image.
+        """
+        p = np.asarray(pose, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"pose must be a finite [x, y, theta], got {pose!r}")
+        x, y, th = p
+        s, m = self.settings, self.marker
+        z = self.camera.settings.marker_height_m
+        img = self._background.copy()
+        body = _circle(x, y, max(s.robot_radius_m, m.radius_m), z)
+        bpx = self.camera.project(body)
+        if np.all(np.isfinite(bpx)):
+            h, w = img.shape
+            pad = self._margin + 2
+            u0 = max(int(math.floor(bpx[:, 0].min())) - pad, 0)
+            v0 = max(int(math.floor(bpx[:, 1].min())) - pad, 0)
+            u1 = min(int(math.ceil(bpx[:, 0].max())) + pad + 1, w)
+            v1 = min(int(math.ceil(bpx[:, 1].max())) + pad + 1, h)
+            if u1 > u0 and v1 > v0:
+                # redraw a patch larger by the blur margin, blur it, paste its inner part
+                e = self._margin
+                pu0, pv0 = max(u0 - e, 0), max(v0 - e, 0)
+                pu1, pv1 = min(u1 + e, w), min(v1 + e, h)
+                patch = self._raw[pv0:pv1, pu0:pu1].copy()
+                off = (pu0, pv0)
+                if s.robot_radius_m > 0:
+                    self._fill(patch, _circle(x, y, s.robot_radius_m, z), s.robot_level, off)
+                self._fill(patch, _circle(x, y, m.radius_m, z), s.marker_level, off)
+                hx = x + m.hole_offset_m * math.cos(th)
+                hy = y + m.hole_offset_m * math.sin(th)
+                self._fill(patch, _circle(hx, hy, m.hole_radius_m, z, 64), s.robot_level, off)
+                patch = self._blur(patch)
+                img[v0:v1, u0:u1] = patch[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+        if noise and self._noise is not None:
+            h, w = img.shape
+            oy = int(self._rng.integers(0, h + 1))
+            ox = int(self._rng.integers(0, w + 1))
+            img = cv2.add(img, self._noise[oy:oy + h, ox:ox + w], dtype=cv2.CV_8U)
+        return img
