@@ -1,0 +1,140 @@
+"""Improved MPC, traditional MPC and backstepping: a reference QP solution, closed-loop error
+bounds on the nonlinear plant, the increment claim of the paper's Fig. 14, forced failures."""
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from bsr_model import ModelParams
+from bsr_model.linearization import discretize_zoh_expm
+from bsr_mpc.mpc import LtvMpc, MpcSettings
+from bsr_mpc.trajectories import make_trajectory
+from bsr_sim.runner import make_controller, metrics, run_closed_loop
+
+
+def test_qp_matches_an_independent_sparse_formulation_solved_by_clarabel():
+    """Paper-style linearization about the reference: the condensed OSQP QP and a sparse
+    formulation written here from scratch (states as variables, expm discretization) agree."""
+    p = ModelParams()
+    s = MpcSettings(linearization="reference", eps_abs=1e-6, eps_rel=1e-6, max_iter=20000)
+    ctrl = LtvMpc(p, s, incremental=True)
+    tr = make_trajectory("pool_line")
+    x0 = np.array([0.45, 0.9, 0.3, 0.05, 0.0])
+    tau_prev = np.array([0.5, 0.01])
+    ctrl.reset(tau_prev)
+    tau, info = ctrl.step(0.0, x0, tr)
+    assert info.status == "solved"
+
+    N, M = s.np, s.nc
+    xd, taud = tr.sample(p.T * np.arange(N + 1), p)
+    dx = cp.Variable((N + 1, 5))
+    du = cp.Variable((M, 2))
+    eps = cp.Variable(nonneg=True)
+    cons = [dx[0] == x0 - xd[0]]
+    cost = 0
+    taus = []
+    for k in range(N):
+        tk = tau_prev + cp.sum(du[: min(k, M - 1) + 1], axis=0)
+        taus.append(tk)
+        Ad, Bd = discretize_zoh_expm(xd[k], p)
+        cons.append(dx[k + 1] == Ad @ dx[k] + Bd @ (tk - taud[k]))
+        cost += cp.sum_squares(cp.multiply(np.sqrt(s.q), dx[k + 1]))
+        cons += [cp.abs(xd[k + 1, 3] + dx[k + 1, 3]) <= s.u_cap + s.slack_speed_scale * eps]
+    for j in range(M):
+        cost += cp.sum_squares(cp.multiply(np.sqrt(s.r), du[j]))
+        cons += [cp.abs(du[j]) <= np.array(p.dtau_max), cp.abs(taus[j]) <= np.array(p.tau_max)]
+    cost += s.rho * cp.square(eps)
+    cp.Problem(cp.Minimize(cost), cons).solve(solver="CLARABEL")
+    ref_plan = tau_prev + np.cumsum(du.value, axis=0)
+    np.testing.assert_allclose(ctrl.plan[:M], ref_plan, atol=2e-4)
+    np.testing.assert_allclose(tau, ref_plan[0], atol=2e-4)
+
+
+CASES = [
+    ("paper_line", None, "literal", (0.015, 0.06, 0.03)),
+    ("paper_square", None, "literal", (0.015, 0.06, 0.03)),
+    ("pool_line", None, "literal", (0.005, 0.035, 0.03)),
+    ("pool_square", 0.1, "literal", (0.025, 0.04, 0.20)),
+    ("pool_square", 0.1, "fossen", (0.025, 0.04, 0.20)),
+    ("pool_square", 0.2, "literal", (0.07, 0.09, 0.35)),
+    pytest.param("pool_square", 0.2, "fossen", (0.07, 0.09, 0.35), marks=pytest.mark.xfail(
+        strict=True, reason="measured MSE x = 0.087 m^2 > 0.07: with fossen drag the robot "
+        "tops out at 0.43 m/s and catches up slowly after the initial 140 deg turn")),
+]
+
+
+@pytest.mark.parametrize("name,speed,drag,bounds", CASES)
+def test_improved_mpc_tracks_within_the_error_bounds(name, speed, drag, bounds):
+    p = ModelParams(drag=drag)
+    tr = make_trajectory(name, speed=speed)
+    ctrl = make_controller("improved", p, MpcSettings(pool_walls=tr.in_pool))
+    run = run_closed_loop(tr, ctrl, p, name="improved")
+    m = metrics(run)
+    assert not run.diverged, run.reason
+    assert m["mse"][0] <= bounds[0] and m["mse"][1] <= bounds[1] and m["mse"][2] <= bounds[2], \
+        m["mse"]
+    assert np.all(np.abs(run.tau) <= np.array(p.tau_max) + 1e-9)
+    dtau = np.diff(np.vstack([np.zeros((1, 2)), run.tau]), axis=0)
+    assert np.all(np.abs(dtau) <= np.array(p.dtau_max) + 1e-9)
+    assert m["limit_violations"] == 0
+    counts = m["solver_status"]
+    assert counts.get("solved", 0) >= 0.99 * len(run.t), counts
+    assert not any("infeasible" in k for k in counts), counts
+    if tr.in_pool:
+        assert m["inside_pool"]
+
+
+def test_traditional_increments_exceed_the_limits_the_improved_mpc_respects():
+    """The paper's Fig. 14 claim, on Case II; increments counted from rest (thrusters at
+    zero before the first command)."""
+    p = ModelParams()
+    tr = make_trajectory("paper_square")
+    out = {}
+    for name in ("traditional", "improved"):
+        run = run_closed_loop(tr, make_controller(name, p, MpcSettings()), p, name=name,
+                              duration=40.0)
+        out[name] = np.abs(np.diff(np.vstack([np.zeros((1, 2)), run.tau]), axis=0)).max(axis=0)
+    assert out["traditional"][0] > p.dfu_max or out["traditional"][1] > p.dfr_max
+    assert np.all(out["improved"] <= np.array(p.dtau_max) + 1e-9)
+
+
+def test_rollout_linearization_diverges_on_case_i_so_it_is_not_the_default():
+    p = ModelParams()
+    tr = make_trajectory("paper_line")
+    run = run_closed_loop(tr, LtvMpc(p, MpcSettings(linearization="rollout")), p)
+    assert run.diverged and "envelope" in run.reason
+
+
+@pytest.mark.parametrize("incremental", [True, False])
+def test_failed_solves_never_yield_bad_thrust(incremental):
+    p = ModelParams()
+    tr = make_trajectory("pool_square")
+    ctrl = LtvMpc(p, MpcSettings(max_iter=1, pool_walls=True), incremental=incremental)
+    x = tr.x0.copy()
+    prev = np.zeros(2)
+    seen = set()
+    for k in range(60):
+        state = x if k % 7 else np.array([np.nan, 0, 0, 0, 0])
+        tau, info = ctrl.step(k * p.T, state, tr)
+        seen.add(info.applied)
+        assert np.all(np.isfinite(tau))
+        assert np.all(np.abs(tau) <= np.array(p.tau_max) + 1e-12)
+        if incremental:
+            assert np.all(np.abs(tau - prev) <= np.array(p.dtau_max) + 1e-12)
+        assert info.applied != "solution" or info.status == "solved"
+        prev = tau
+    assert "fallback_neutral" in seen
+
+
+def test_backstepping_unclipped_exceeds_limits_clipped_does_not():
+    """The paper's Fig. 17: the unconstrained law overshoots the thruster limits."""
+    from bsr_mpc.backstepping import Backstepping, BacksteppingSettings
+
+    p = ModelParams(drag="fossen")
+    tr = make_trajectory("pool_square", speed=0.2)
+    run = run_closed_loop(tr, make_controller("backstepping", p), p)
+    assert not run.diverged
+    assert np.abs(run.tau).max(axis=0)[0] > p.fu_max
+    assert metrics(run)["limit_violations"] > 0
+    run = run_closed_loop(tr, Backstepping(p, BacksteppingSettings(clip=True)), p)
+    assert np.all(np.abs(run.tau) <= np.array(p.tau_max) + 1e-12)
