@@ -1,0 +1,376 @@
+"""The simulator node (``simulator``): the plant of :mod:`bsr_sim.sim_core` on the topics of
+the design contract.
+
+Subscribes
+    ``thrusters/command`` (``sensor_msgs/JointState``: names ``thruster_1..4``, effort = thrust
+    [N], stamp = the stamp of the measurements it answers).
+Publishes
+    ``imu/data`` (``sensor_msgs/Imu``: yaw in ``orientation``, ``angular_velocity.z``,
+    covariances from the noise settings), ``sim/ground_truth`` (``nav_msgs/Odometry``: pose in
+    ``pool``, twist ``(u, r)`` in ``base_link``), ``camera/image_raw`` + ``camera/camera_info``
+    (synthetic overhead camera, see :class:`CameraSeam`), ``/clock`` (lockstep only) and
+    ``/diagnostics``.
+
+Modes (``sim.mode``)
+    ``lockstep``: at step k the node publishes ``/clock`` = t_k = k T and the measurements
+    stamped t_k, then waits for the ``thrusters/command`` stamped t_k, applies it over
+    ``[t_k, t_k+1]`` and repeats. If no such command arrives within ``sim.lockstep_timeout_s``
+    of wall time, the step is taken with the last command and counted as a *miss*. Commands
+    with another stamp are counted as stale (or early) and ignored. At start the t_0
+    measurements are republished every ``sim.start_republish_s`` until the first answer (the
+    rest of the graph may still be discovering); if none comes within ``sim.start_timeout_s``
+    the node fails (exit 1). Stamps are exact integers of nanoseconds ``k * round(T * 1e9)``.
+    ``realtime``: a steady-clock timer steps at 1/T with the latest command, or zero thrust if
+    there is none or it is older than ``sim.command_timeout_s`` (steady clock); stamps are the
+    node's clock (``use_sim_time`` must be false).
+
+``sim.duration_s`` > 0: after the state at t = duration has been published the node publishes
+a final diagnostic, prints ``simulator: finished ...`` and exits 0. A model divergence publishes
+an ERROR diagnostic and exits 1 with the reason.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import Imu, JointState
+
+from bsr_model.config import ConfigError, Param
+from bsr_model.dynamics import ModelDivergence
+from bsr_model.params import MODEL_PARAMS, ModelParams
+from bsr_ros.convert import (
+    make_diagnostic_array,
+    make_diagnostic_status,
+    make_odometry,
+    ns_to_stamp,
+    quaternion_msg,
+    stamp_to_ns,
+)
+from bsr_ros.node_main import EXIT_FAILURE, NodeExit, run
+from bsr_ros.params import declare_and_validate
+from bsr_ros.qos import clock_qos, command_qos, diagnostics_qos, sensor_qos
+from bsr_thrusters.geometry import THRUSTER_PARAMS, ThrusterGeometry
+
+from .sim_core import SIM_NODE_PARAMS, SIM_PARAMS, SimNodeSettings, SimSettings, Simulator
+
+__all__ = ["NODE_NAME", "CameraSeam", "SimNode", "main", "parse_thruster_command"]
+
+NODE_NAME = "simulator"
+#: Variance floor in the Imu covariances (a zero variance would claim a perfect sensor) [rad^2].
+_VAR_FLOOR = 1e-9
+
+
+def parse_thruster_command(msg: Any, names: tuple[str, ...]) -> np.ndarray:
+    """Thrusts [N] in ``names`` order from a ``sensor_msgs/JointState``.
+
+    Raises
+    ------
+    ValueError
+        Names missing or duplicated, efforts missing or not finite.
+    """
+    got = list(msg.name)
+    effort = list(msg.effort)
+    if len(got) != len(effort):
+        raise ValueError(f"{len(got)} names but {len(effort)} efforts")
+    if len(set(got)) != len(got):
+        raise ValueError(f"duplicate names {got}")
+    missing = [n for n in names if n not in got]
+    if missing:
+        raise ValueError(f"missing thruster(s) {missing} (got {got})")
+    idx = {n: i for i, n in enumerate(got)}
+    thrusts = np.array([effort[idx[n]] for n in names], dtype=float)
+    if not np.all(np.isfinite(thrusts)):
+        raise ValueError(f"non-finite thrust {thrusts.tolist()}")
+    return thrusts
+
+
+class CameraSeam:
+    """Synthetic overhead camera: renders the robot's pose and publishes
+    ``camera/image_raw`` (mono8) and ``camera/camera_info``.
+
+    The renderer (:mod:`bsr_sim.camera_render`) and the camera model
+    (:mod:`bsr_localization.camera`) are optional here: if they cannot be imported, the node
+    runs without camera topics and says so once in its log and in its diagnostics.
+    """
+
+    def __init__(self) -> None:
+        self.available = False
+        self.reason = ""
+        self._mods: dict[str, Any] = {}
+        try:
+            from bsr_localization import camera as cam_mod
+            from bsr_sim import camera_render as render_mod
+        except ImportError as exc:
+            self.reason = f"camera modules not importable ({exc})"
+            return
+        self._mods = {"camera": cam_mod, "render": render_mod}
+        self.reason = "renderer integration pending"  # TODO(sim): wire TopDownRenderer
+
+    def specs(self) -> tuple[Param, ...]:
+        """The parameters the camera needs (empty when unavailable)."""
+        if not self.available:
+            return ()
+        return tuple(self._mods["camera"].CAMERA_PARAMS) + tuple(
+            self._mods["render"].RENDER_PARAMS)
+
+    def setup(self, node: Node, values: Mapping[str, Any], seed: int) -> None:
+        """Build the renderer from validated ``values`` and create the publishers."""
+        raise NotImplementedError  # completed when the renderer is committed
+
+    def publish(self, stamp: Any, state: np.ndarray) -> None:
+        """Render ``state`` and publish image and info stamped ``stamp``."""
+        raise NotImplementedError
+
+
+class SimNode(Node):
+    """The ``simulator`` node (see the module docstring)."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._camera = CameraSeam()
+        specs = SIM_PARAMS + SIM_NODE_PARAMS + MODEL_PARAMS + THRUSTER_PARAMS
+        values = declare_and_validate(self, specs + self._camera.specs())
+        self.model = ModelParams.from_flat(values)
+        self.settings = SimSettings.from_flat(values)
+        self.run_settings = rs = SimNodeSettings.from_flat(values)
+        self.geometry = ThrusterGeometry.from_flat(values)
+        use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        if rs.mode == "realtime" and use_sim_time:
+            raise ConfigError("sim.mode 'realtime' steps on the wall clock: "
+                              "use_sim_time must be false")
+        self.sim = Simulator(self.model, self.settings, self.geometry)
+        self._period_ns = round(self.model.T * 1e9)
+        self._n_steps = rs.steps(self.model.T)
+        self._lockstep = rs.mode == "lockstep"
+
+        self._camera_on = rs.camera_enabled and self._camera.available
+        if self._camera_on:
+            self._camera.setup(self, values, self.settings.seed)
+        elif rs.camera_enabled:
+            self.get_logger().warning(f"no camera topics: {self._camera.reason}")
+
+        self._pub_imu = self.create_publisher(Imu, "imu/data", sensor_qos())
+        self._pub_gt = self.create_publisher(Odometry, "sim/ground_truth", sensor_qos())
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
+                                               diagnostics_qos())
+        self._pub_clock = (self.create_publisher(ClockMsg, "/clock", clock_qos())
+                           if self._lockstep else None)
+        self.create_subscription(JointState, "thrusters/command", self._on_command,
+                                 command_qos())
+
+        # counters (diagnostics)
+        self.answered = 0
+        self.misses = 0
+        self.stale = 0
+        self.early = 0
+        self.rejected = 0
+        self.command_timeouts = 0
+        self._last_reject = ""
+        self._error = ""
+
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._thrusts = np.zeros(self.geometry.n)
+        self._thrusts_at: float | None = None  # time.monotonic() of the last command
+        self._started = False
+        self._start_wall = time.monotonic()
+        self._finished = False
+
+        self.create_timer(rs.diagnostics_period_s, self._publish_diagnostics, clock=self._steady)
+        if self._lockstep:
+            self._timeout_timer = self.create_timer(rs.lockstep_timeout_s, self._on_miss,
+                                                    clock=self._steady, autostart=False)
+            self._start_timer = self.create_timer(rs.start_republish_s, self._on_start_tick,
+                                                  clock=self._steady)
+            self._publish_measurements()
+        else:
+            self._tick_timer = self.create_timer(self.model.T, self._on_tick, clock=self._steady)
+            self._first_tick = True
+        self.get_logger().info(
+            f"mode {rs.mode}, T = {self.model.T} s, duration "
+            f"{rs.duration_s if self._n_steps else 'unlimited'} s, drag '{self.model.drag}', "
+            f"disturbance {'on' if self.settings.disturbance else 'off'}, seed "
+            f"{self.settings.seed}")
+
+    # ------------------------------------------------------------------ stamps
+    def _stamp(self) -> Any:
+        if self._lockstep:
+            return ns_to_stamp(self.sim.k * self._period_ns)
+        return self.get_clock().now().to_msg()
+
+    # ------------------------------------------------------------------ publishing
+    def _publish_measurements(self) -> None:
+        stamp = self._stamp()
+        if self._pub_clock is not None:
+            clk = ClockMsg()
+            clk.clock = stamp
+            self._pub_clock.publish(clk)
+        s = self.settings
+        yaw, rate = self.sim.imu()
+        imu = Imu()
+        imu.header.stamp = stamp
+        imu.header.frame_id = "base_link"
+        imu.orientation = quaternion_msg(yaw)
+        imu.orientation_covariance = [
+            _VAR_FLOOR, 0.0, 0.0, 0.0, _VAR_FLOOR, 0.0, 0.0, 0.0,
+            max(s.yaw_noise_std_rad**2, _VAR_FLOOR)]
+        imu.angular_velocity.z = rate
+        imu.angular_velocity_covariance = [
+            _VAR_FLOOR, 0.0, 0.0, 0.0, _VAR_FLOOR, 0.0, 0.0, 0.0,
+            max(s.yaw_rate_noise_std_radps**2, _VAR_FLOOR)]
+        imu.linear_acceleration_covariance[0] = -1.0  # not measured
+        self._pub_imu.publish(imu)
+        self._pub_gt.publish(make_odometry(stamp, self.sim.state))
+        if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
+            self._camera.publish(stamp, self.sim.state)
+
+    def _status(self) -> Any:
+        rs = self.run_settings
+        level = "OK"
+        message = "running" if self._started or not self._lockstep else "waiting for the graph"
+        if self.misses or self.rejected:
+            level = "WARN"
+            message = f"{self.misses} lockstep misses, {self.rejected} rejected commands"
+        if self._finished:
+            message = "finished"
+        if self._error:
+            level, message = "ERROR", self._error
+        values = {
+            "mode": rs.mode, "t_s": self.sim.t, "steps": self.sim.k,
+            "answered": self.answered, "misses": self.misses, "stale_commands": self.stale,
+            "early_commands": self.early, "rejected_commands": self.rejected,
+            "command_timeouts": self.command_timeouts,
+            "thrust_saturations": self.sim.saturations,
+            "camera": "on" if self._camera_on else f"off ({self._camera.reason or 'disabled'})",
+        }
+        if self._last_reject:
+            values["last_rejected"] = self._last_reject
+        return make_diagnostic_status(self.get_fully_qualified_name(), level, message, values,
+                                      hardware_id="bsr_sim")
+
+    def _publish_diagnostics(self) -> None:
+        self._pub_diag.publish(make_diagnostic_array(self._stamp(), [self._status()]))
+
+    def _flush(self) -> None:
+        for pub in (self._pub_diag, self._pub_gt, self._pub_imu):
+            pub.wait_for_all_acked(Duration(seconds=2.0))
+
+    # ------------------------------------------------------------------ stepping
+    def _advance(self) -> None:
+        """Step once with the current thrusts, publish, finish if the duration is reached."""
+        try:
+            self.sim.make_step(self._thrusts)
+        except ModelDivergence as exc:
+            self._error = f"model divergence: {exc}"
+            self._stop_timers()
+            self._publish_diagnostics()
+            self._flush()
+            raise NodeExit(EXIT_FAILURE, self._error) from exc
+        self._publish_measurements()
+        if self._n_steps is not None and self.sim.k >= self._n_steps:
+            self._finished = True
+            self._stop_timers()
+            self._publish_diagnostics()
+            self._flush()
+            raise NodeExit(0, f"finished: t = {self.sim.t:.3f} s, {self.sim.k} steps, "
+                              f"{self.answered} answered, {self.misses} misses")
+        if self._lockstep:
+            self._timeout_timer.reset()
+
+    def _stop_timers(self) -> None:
+        if self._lockstep:
+            self._timeout_timer.cancel()
+            self._start_timer.cancel()
+        else:
+            self._tick_timer.cancel()
+
+    def _on_command(self, msg: Any) -> None:
+        try:
+            thrusts = parse_thruster_command(msg, self.geometry.names)
+        except ValueError as exc:
+            self.rejected += 1
+            self._last_reject = str(exc)
+            self.get_logger().warning(f"rejected thruster command: {exc}",
+                                      throttle_duration_sec=2.0)
+            return
+        if not self._lockstep:
+            self._thrusts, self._thrusts_at = thrusts, time.monotonic()
+            return
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        awaited = self.sim.k * self._period_ns
+        if stamp_ns < awaited:
+            self.stale += 1
+            return
+        if stamp_ns > awaited:
+            self.early += 1
+            self.get_logger().warning(
+                f"thruster command stamped {stamp_ns * 1e-9:.3f} s is ahead of sim time "
+                f"{awaited * 1e-9:.3f} s: ignored", throttle_duration_sec=2.0)
+            return
+        if self._finished or self._error:
+            return
+        if not self._started:
+            self._started = True
+            self._start_timer.cancel()
+            self.get_logger().info(
+                f"first command after {time.monotonic() - self._start_wall:.2f} s: stepping")
+        self.answered += 1
+        self._thrusts = thrusts
+        self._advance()
+
+    def _on_miss(self) -> None:
+        if not self._started or self._finished:
+            return
+        self.misses += 1
+        self.get_logger().warning(
+            f"no thruster command for t = {self.sim.t:.3f} s within "
+            f"{self.run_settings.lockstep_timeout_s} s: stepping with the last one "
+            f"({self.misses} misses)", throttle_duration_sec=2.0)
+        self._advance()
+
+    def _on_start_tick(self) -> None:
+        if self._started:
+            self._start_timer.cancel()
+            return
+        waited = time.monotonic() - self._start_wall
+        if waited > self.run_settings.start_timeout_s:
+            self._error = (f"no thruster command answered the first measurements within "
+                           f"{self.run_settings.start_timeout_s} s (is the rest of the graph "
+                           f"running on this ROS domain?)")
+            self._stop_timers()
+            self._publish_diagnostics()
+            self._flush()
+            raise NodeExit(EXIT_FAILURE, self._error)
+        self._publish_measurements()  # same stamp t_0 again, for late subscribers
+
+    def _on_tick(self) -> None:
+        if self._first_tick:
+            self._first_tick = False
+            self._started = True
+            self._publish_measurements()
+            return
+        age = (None if self._thrusts_at is None else time.monotonic() - self._thrusts_at)
+        if age is None or age > self.run_settings.command_timeout_s:
+            if age is not None and np.any(self._thrusts != 0.0):
+                self.command_timeouts += 1
+            self._thrusts = np.zeros(self.geometry.n)
+        self._advance()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point: ``bsr-sim-node --ros-args --params-file FILE -r __ns:=/bsr``."""
+    run(SimNode, args)
+
+
+if __name__ == "__main__":
+    main()

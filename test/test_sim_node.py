@@ -1,0 +1,279 @@
+"""Simulator node as a separate process, driven over DDS by a test client.
+
+Lockstep: one step per answered command, ground truth equal to an offline ``Simulator`` run
+with the same thrust sequence, misses step with the last command. Realtime: ~20 Hz on the
+wall clock, zero thrust after the command timeout. Bad parameter files: non-zero exit with the
+key named in one line on stderr.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("rclpy")
+
+import rosproc  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from sensor_msgs.msg import Imu, JointState  # noqa: E402
+
+from bsr_model.params import ModelParams  # noqa: E402
+from bsr_ros.convert import ns_to_stamp, odometry_to_state, stamp_to_ns  # noqa: E402
+from bsr_ros.qos import diagnostics_qos  # noqa: E402
+from bsr_sim.sim_core import SimSettings, Simulator, wrap_angle  # noqa: E402
+
+pytestmark = pytest.mark.ros
+RosTestClient = rosproc.RosTestClient
+ros_domain = rosproc.ros_domain  # fixtures
+node_procs = rosproc.node_procs
+
+T_NS = 50_000_000
+NAMES = ["thruster_1", "thruster_2", "thruster_3", "thruster_4"]
+
+
+def thrusts_for(k: int) -> list[float]:
+    """A deterministic thrust sequence inside the thruster ranges [N]."""
+    return [0.3 + 0.2 * math.sin(0.3 * k), 0.25, 0.1 * math.cos(0.2 * k), -0.05]
+
+
+def write_params(tmp_path: Path, sim: dict[str, Any], shared: dict[str, Any] | None = None,
+                 section: str = "/**/simulator") -> Path:
+    doc = {"/**": {"ros__parameters": shared or {"model": {"drag": "literal"}}},
+           section: {"ros__parameters": {"sim": sim}}}
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def command(stamp_ns: int, thrusts: list[float]) -> JointState:
+    msg = JointState()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.name = list(NAMES)
+    msg.effort = [float(v) for v in thrusts]
+    return msg
+
+
+def diag_values(msg: DiagnosticArray) -> dict[str, str]:
+    return {kv.key: kv.value for kv in msg.status[0].values}
+
+
+def by_stamp(msgs: list[Odometry]) -> dict[int, Odometry]:
+    out: dict[int, Odometry] = {}
+    for m in msgs:
+        out.setdefault(stamp_to_ns(m.header.stamp), m)
+    return out
+
+
+def assert_matches(gt: Odometry, x: np.ndarray) -> None:
+    got = odometry_to_state(gt)
+    np.testing.assert_allclose(got[[0, 1, 3, 4]], x[[0, 1, 3, 4]], rtol=0, atol=1e-12)
+    assert abs(wrap_angle(got[2] - x[2])) < 1e-12
+
+
+BASE = {"camera": {"enabled": False}, "diagnostics_period_s": 0.2}
+
+
+def start_sim(node_procs, tmp_path, sim: dict[str, Any]):
+    cfg = write_params(tmp_path, {**BASE, **sim})
+    proc = node_procs.start_node("simulator", "bsr_sim.sim_node", params_files=[cfg])
+    node_procs.wait_ready("simulator", timeout=30.0)
+    return proc
+
+
+def test_lockstep_ground_truth_equals_offline_run(ros_domain, node_procs, tmp_path):
+    n = 40
+    sim_params = {"duration_s": n * 0.05, "lockstep_timeout_s": 20.0, "seed": 7,
+                  "disturbance": {"enabled": True, "wave_force_rms_n": 0.1,
+                                  "current_std_mps": 0.05}}
+    proc = start_sim(node_procs, tmp_path, sim_params)
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        pub = client.publisher("thrusters/command", JointState)
+
+        def answer(imu: Imu) -> None:
+            k = stamp_to_ns(imu.header.stamp) // T_NS
+            pub.publish(command(stamp_to_ns(imu.header.stamp), thrusts_for(k)))
+
+        imus = client.subscribe("imu/data", Imu, callback=answer)
+        gts = client.subscribe("sim/ground_truth", Odometry)
+        diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
+        client.wait_for(lambda: any(d.status[0].message == "finished" for d in diags),
+                        timeout=60.0, what="the final 'finished' diagnostic",
+                        check_procs=False)
+        assert proc.wait(timeout=10.0) == 0
+    assert "simulator: finished" in proc.output()
+
+    stamps = [stamp_to_ns(m.header.stamp) for m in gts]
+    # t_0 may be republished while the graph starts; every later step exactly once, in order
+    later = [s for s in stamps if s > 0]
+    assert later == [k * T_NS for k in range(1, n + 1)]
+    assert {stamp_to_ns(m.header.stamp) for m in imus} == {k * T_NS for k in range(n + 1)}
+
+    final = diag_values(next(d for d in diags if d.status[0].message == "finished"))
+    assert final["steps"] == str(n) and final["answered"] == str(n) and final["misses"] == "0"
+
+    flat = {"sim.seed": 7, "sim.disturbance.enabled": True,
+            "sim.disturbance.wave_force_rms_n": 0.1, "sim.disturbance.current_std_mps": 0.05}
+    offline = Simulator(ModelParams(), SimSettings.from_flat(flat))
+    got = by_stamp(gts)
+    assert_matches(got[0], offline.state)
+    for k in range(n):
+        offline.make_step(thrusts_for(k))
+        assert_matches(got[(k + 1) * T_NS], offline.state)
+    # the disturbance really acted: a run without it ends elsewhere
+    calm = Simulator(ModelParams(), SimSettings.from_flat({**flat,
+                                                           "sim.disturbance.enabled": False}))
+    for k in range(n):
+        calm.make_step(thrusts_for(k))
+    assert np.linalg.norm(calm.state[:2] - offline.state[:2]) > 1e-3
+
+
+def test_lockstep_steps_once_per_answer_and_ignores_other_stamps(ros_domain, node_procs,
+                                                                  tmp_path):
+    start_sim(node_procs, tmp_path, {"lockstep_timeout_s": 60.0})
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        pub = client.publisher("thrusters/command", JointState)
+        budget = {"n": 5}
+
+        def answer(imu: Imu) -> None:
+            if budget["n"] > 0:
+                budget["n"] -= 1
+                pub.publish(command(stamp_to_ns(imu.header.stamp), [0.2] * 4))
+
+        imus = client.subscribe("imu/data", Imu, callback=answer)
+        gts = client.subscribe("sim/ground_truth", Odometry)
+        diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
+
+        def latest() -> int:
+            return max((stamp_to_ns(m.header.stamp) for m in gts), default=-1)
+
+        client.wait_for(lambda: latest() == 5 * T_NS, timeout=30.0, what="ground truth at t_5")
+        client.spin_for(1.0)  # no answer for t_5: nothing may move
+        assert latest() == 5 * T_NS
+        assert max(stamp_to_ns(m.header.stamp) for m in imus) == 5 * T_NS
+
+        pub.publish(command(3 * T_NS, [1.0] * 4))  # stale
+        pub.publish(command(9 * T_NS, [1.0] * 4))  # ahead of sim time
+        client.spin_for(0.5)
+        assert latest() == 5 * T_NS
+
+        pub.publish(command(5 * T_NS, [0.2] * 4))  # the answer: exactly one step
+        client.wait_for(lambda: latest() == 6 * T_NS, timeout=10.0, what="ground truth at t_6")
+        client.spin_for(0.5)
+        assert latest() == 6 * T_NS
+
+        def counters() -> dict[str, str] | None:
+            for d in reversed(diags):
+                v = diag_values(d)
+                if v["steps"] == "6":
+                    return v
+            return None
+
+        v = client.wait_for(counters, timeout=10.0, what="diagnostics after step 6")
+        assert v["answered"] == "6" and v["misses"] == "0"
+        assert v["early_commands"] == "1" and int(v["stale_commands"]) >= 1
+
+
+def test_lockstep_miss_steps_with_the_last_command(ros_domain, node_procs, tmp_path):
+    start_sim(node_procs, tmp_path, {"lockstep_timeout_s": 0.15})
+    a = [0.4, 0.1, 0.3, 0.2]
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        pub = client.publisher("thrusters/command", JointState)
+        answered: list[int] = []
+
+        def answer(imu: Imu) -> None:
+            s = stamp_to_ns(imu.header.stamp)
+            if s == 0 and not answered:  # answer t_0 once, then fall silent
+                answered.append(s)
+                pub.publish(command(0, a))
+
+        client.subscribe("imu/data", Imu, callback=answer)
+        gts = client.subscribe("sim/ground_truth", Odometry)
+        diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
+        client.wait_for(lambda: len(by_stamp(gts)) >= 6, timeout=20.0,
+                        what="5 steps taken on lockstep timeouts")
+        client.wait_for(lambda: any(int(diag_values(d)["misses"]) >= 4 for d in diags),
+                        timeout=10.0, what="diagnostics counting the misses")
+    offline = Simulator(ModelParams(), SimSettings())
+    got = by_stamp(gts)
+    for k in range(1, 6):
+        offline.make_step(a)
+        assert_matches(got[k * T_NS], offline.state)
+
+
+def test_realtime_publishes_at_20_hz_and_zeroes_stale_commands(ros_domain, node_procs,
+                                                                tmp_path):
+    start_sim(node_procs, tmp_path, {"mode": "realtime", "command_timeout_s": 0.2})
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        imus = client.subscribe("imu/data", Imu)
+        gts = client.subscribe("sim/ground_truth", Odometry)
+        client.wait_for(lambda: len(imus) >= 3, timeout=20.0, what="first IMU messages")
+        n0, t0 = len(imus), time.monotonic()
+        client.spin_for(2.0)
+        rate = (len(imus) - n0) / (time.monotonic() - t0)
+        assert 17.0 <= rate <= 22.0, f"{rate:.1f} Hz"
+        # stamps follow the wall clock
+        assert abs(stamp_to_ns(imus[-1].header.stamp) * 1e-9 - time.time()) < 1.0
+        assert all(odometry_to_state(g)[3] == 0.0 for g in gts)  # no command: zero thrust
+
+        pub = client.publisher("thrusters/command", JointState)
+        client.wait_for_subscribers(pub)
+        pub.publish(command(0, [0.5] * 4))  # stamp is irrelevant in realtime
+        client.wait_for(lambda: odometry_to_state(gts[-1])[3] > 0.05, timeout=5.0,
+                        what="surge speed from the command")
+        # after the 0.2 s command timeout the thrust is zero and the robot coasts to rest
+        client.wait_for(lambda: 0.0 <= odometry_to_state(gts[-1])[3] < 1e-3, timeout=5.0,
+                        what="surge decaying after the command timed out")
+
+
+BAD = [
+    ({"bogus": 1}, None, "sim.bogus"),
+    ({"seed": "abc"}, None, "sim.seed"),
+    ({"substeps": 0}, None, "sim.substeps"),
+    ({"mode": "fast"}, None, "sim.mode"),
+    ({"initial_state": [0.0, 0.0]}, None, "sim.initial_state"),
+    ({"seed": 1}, {"model": {"b1": -1.0}}, "model.b1"),
+    ({"seed": 1}, {"model": {"b9": 1.0}}, "model.b9"),
+    ({"seed": 1}, {"thrusters": {"x_m": [0.0, 0.0]}}, "thrusters.x_m"),
+]
+
+
+@pytest.mark.parametrize(("sim", "shared", "key"), BAD, ids=[b[2] for b in BAD])
+def test_bad_parameters_exit_nonzero_naming_the_key(ros_domain, tmp_path, sim, shared, key):
+    cfg = write_params(tmp_path, sim, shared)
+    res = subprocess.run(
+        [sys.executable, "-m", "bsr_sim.sim_node", "--ros-args", "-r", "__ns:=/bsr",
+         "--params-file", str(cfg)],
+        env=ros_domain, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("simulator: ") and f"'{key}'" in lines[0]
+    assert "ready" not in res.stdout
+
+
+def test_bare_section_name_is_refused(ros_domain, tmp_path):
+    cfg = write_params(tmp_path, {"seed": 3}, section="simulator")
+    res = subprocess.run(
+        [sys.executable, "-m", "bsr_sim.sim_node", "--ros-args", "-r", "__ns:=/bsr",
+         "--params-file", str(cfg)],
+        env=ros_domain, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "'/**/simulator:'" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_realtime_with_sim_time_is_refused(ros_domain, tmp_path):
+    cfg = write_params(tmp_path, {"mode": "realtime"})
+    res = subprocess.run(
+        [sys.executable, "-m", "bsr_sim.sim_node", "--ros-args", "-r", "__ns:=/bsr",
+         "--params-file", str(cfg), "-p", "use_sim_time:=true"],
+        env=ros_domain, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "use_sim_time" in res.stderr
