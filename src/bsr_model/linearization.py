@@ -22,6 +22,8 @@ circle, so it is unstable, while ZOH's ``exp(-T a2/a1) = 0.054`` is not.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
@@ -66,36 +68,38 @@ def continuous_jacobians(x: ArrayLike, p: ModelParams) -> tuple[NDArray, NDArray
     return A, B
 
 
+_INV_FACT = [1.0 / math.factorial(k) for k in range(16)]
+_SERIES_TERMS = 10
+
+
+def _phi_series(z: NDArray, n: int) -> NDArray:
+    """``sum_k (-z)^k / (k+n)!`` by Horner's rule (|z| < 0.2: error below 1e-16)."""
+    h = np.full_like(z, _INV_FACT[_SERIES_TERMS + n])
+    for k in range(_SERIES_TERMS - 1, -1, -1):
+        h = h * (-z) + _INV_FACT[k + n]
+    return h
+
+
 def phi_functions(lam: ArrayLike, T: float) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """``phi_0..phi_3`` of a decay rate ``lam`` [1/s] over ``[0, T]``.
 
     ``phi_0 = exp(-lam T)``, ``phi_1 = (1 - phi_0)/lam``, ``phi_2 = (T - phi_1)/lam``,
-    ``phi_3 = (T^2/2 - phi_2)/lam``; a Taylor series is used where ``|lam T|`` is small, so
+    ``phi_3 = (T^2/2 - phi_2)/lam``; a Taylor series is used where ``|lam T| < 0.2``, so
     ``lam`` may be zero or negative (the literal model's unstable surge above the drag peak).
     """
     lam = np.asarray(lam, dtype=float)
     z = lam * T
-    small = np.abs(z) < 0.2
-    zs = np.where(small, 1.0, z)
-    ls = np.where(small, 1.0, lam)
     p0 = np.exp(-z)
-    p1_big = -np.expm1(-zs) / ls
-    p2_big = (T - p1_big) / ls
-    p3_big = (0.5 * T * T - p2_big) / ls
-    # series: phi_n = T^n sum_k (-z)^k / (k+n)!
-    zz = np.where(small, z, 0.0)
-    s1 = s2 = s3 = 0.0
-    term1, term2, term3 = 1.0, 0.5, 1.0 / 6.0
-    for k in range(12):
-        s1 = s1 + term1
-        s2 = s2 + term2
-        s3 = s3 + term3
-        term1 = term1 * (-zz) / (k + 2)
-        term2 = term2 * (-zz) / (k + 3)
-        term3 = term3 * (-zz) / (k + 4)
-    p1 = np.where(small, T * s1, p1_big)
-    p2 = np.where(small, T * T * s2, p2_big)
-    p3 = np.where(small, T**3 * s3, p3_big)
+    small = np.abs(z) < 0.2
+    ls = np.where(small, 1.0, lam)
+    p1 = -np.expm1(-z) / ls
+    p2 = (T - p1) / ls
+    p3 = (0.5 * T * T - p2) / ls
+    if np.any(small):
+        zz = np.where(small, z, 0.0)
+        p1 = np.where(small, T * _phi_series(zz, 1), p1)
+        p2 = np.where(small, T * T * _phi_series(zz, 2), p2)
+        p3 = np.where(small, T**3 * _phi_series(zz, 3), p3)
     return p0, p1, p2, p3
 
 

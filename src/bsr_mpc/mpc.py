@@ -101,6 +101,8 @@ MPC_PARAMS: tuple[Param, ...] = (
           kind="bool"),
     Param("mpc.pool_length", POOL_LENGTH_M, "pool extent along x [m]", lo=0.1, hi=1000.0),
     Param("mpc.pool_width", POOL_WIDTH_M, "pool extent along y [m]", lo=0.1, hi=1000.0),
+    Param("mpc.wall_stride", 2, "wall constraints on every n-th predicted step (and the last)",
+          kind="int", lo=1, hi=100),
     Param("mpc.wall_margin", 0.1, "distance kept from the walls [m]", lo=0.0, hi=10.0),
     Param("mpc.slack_wall_scale", 0.01, "position violation per slack unit [m]", lo=1e-6, hi=1.0),
     Param("mpc.max_iter", 1000, "OSQP iteration limit per solve", kind="int", lo=1, hi=100000),
@@ -134,6 +136,7 @@ class MpcSettings:
     pool_walls: bool = False
     pool_length: float = POOL_LENGTH_M
     pool_width: float = POOL_WIDTH_M
+    wall_stride: int = 2
     wall_margin: float = 0.1
     slack_wall_scale: float = 0.01
     max_iter: int = 1000
@@ -248,16 +251,27 @@ class LtvMpc:
         if self.incremental:
             rows.append(np.hstack([S, np.zeros((2 * M, 1))]))
         self._n_fixed = sum(r.shape[0] for r in rows)
-        # (c) speed cap, two one-sided rows per step; (d) walls, four per step
-        n_soft = 2 * N + (4 * N if self.s.pool_walls else 0)
-        pattern_soft = np.ones((n_soft, nz))
+        # (c) speed cap: two one-sided rows per predicted step; (d) walls: four rows per
+        # constrained step. The predicted state k+1 depends on the decision pairs
+        # j <= min(k, Nc-1) only (causality), which fixes the sparsity pattern.
+        ks = np.arange(N)
+        wk = np.unique(np.concatenate([ks[self.s.wall_stride - 1:: self.s.wall_stride],
+                                       [N - 1]]))
+        self._wall_k = wk if self.s.pool_walls else np.zeros(0, dtype=int)
+        soft_k = np.concatenate([ks, ks] + [self._wall_k] * 4)
+        n_soft = soft_k.size
+        ncols = 2 * (np.minimum(soft_k, M - 1) + 1)
+        pattern_soft = np.zeros((n_soft, nz), dtype=bool)
+        for i, nc in enumerate(ncols):
+            pattern_soft[i, :nc] = True
+        pattern_soft[:, -1] = True
         # (e) eps >= 0
-        eps_row = np.zeros((1, nz))
-        eps_row[0, -1] = 1.0
+        eps_row = np.zeros((1, nz), dtype=bool)
+        eps_row[0, -1] = True
         fixed = np.vstack(rows)
         self._fixed = fixed
         self._n_soft = n_soft
-        pattern = np.vstack([fixed != 0, pattern_soft != 0, eps_row != 0])
+        pattern = np.vstack([fixed != 0, pattern_soft, eps_row])
         self._m = pattern.shape[0]
         self._A_mask = pattern
         # CSC data order = column-major walk over the pattern
@@ -269,15 +283,16 @@ class LtvMpc:
         self._Adense[-1, -1] = 1.0
         # soft rows' slack column coefficients
         su, sw = self.s.slack_speed_scale, self.s.slack_wall_scale
-        eps_col = [-su] * N + [su] * N
-        if self.s.pool_walls:
-            eps_col += [-sw] * N + [sw] * N + [-sw] * N + [sw] * N
+        nw = self._wall_k.size
+        eps_col = [-su] * N + [su] * N + [-sw] * nw + [sw] * nw + [-sw] * nw + [sw] * nw
         self._eps_col = np.array(eps_col)
         r0, r1 = fixed.shape[0], fixed.shape[0] + n_soft
         self._soft = slice(r0, r1)
         self._Adense[self._soft, -1] = self._eps_col
         # placeholder matrices with the full pattern (values set on the first update)
         A0 = sp.csc_matrix(self._A_mask.astype(float))
+        if A0.nnz != self._A_idx[0].size:  # pragma: no cover - construction invariant
+            raise RuntimeError("constraint sparsity pattern mismatch")
         P0 = sp.csc_matrix(np.triu(np.ones((nz, nz))))
         self._solver = osqp.OSQP()
         settings: dict[str, Any] = dict(
@@ -400,12 +415,13 @@ class LtvMpc:
         wk = dx0
         off = self.tau_prev - tau_nom if self.incremental else -tau_nom
         for k in range(N):
-            Th = Ad[k] @ Th
             j = min(k, M - 1)
+            Th = Ad[k] @ Th
+            Th3 = Th.reshape(5, M, 2)
             if self.incremental:
-                Th[:, : 2 * (j + 1)] += np.tile(Bd[k], (1, j + 1))
+                Th3[:, : j + 1, :] += Bd[k][:, None, :]
             else:
-                Th[:, 2 * j: 2 * j + 2] += Bd[k]
+                Th3[:, j, :] += Bd[k]
             wk = Ad[k] @ wk + Bd[k] @ off[k]
             if defect is not None:
                 wk = wk + defect[k]
@@ -446,15 +462,18 @@ class LtvMpc:
         lo[r0 + N: r0 + 2 * N], hi[r0 + N: r0 + 2 * N] = -cap - free[:, 3], np.inf
         if self.s.pool_walls:
             m_ = self.s.wall_margin
+            wk = self._wall_k
+            nw = wk.size
             bounds = ((0, m_, self.s.pool_length - m_), (1, m_, self.s.pool_width - m_))
             rr = r0 + 2 * N
             for axis, lo_b, hi_b in bounds:
-                Tax = Theta[:, axis, :]
-                A[rr: rr + N, :nz2] = Tax
-                lo[rr: rr + N], hi[rr: rr + N] = -np.inf, hi_b - free[:, axis]
-                A[rr + N: rr + 2 * N, :nz2] = Tax
-                lo[rr + N: rr + 2 * N], hi[rr + N: rr + 2 * N] = lo_b - free[:, axis], np.inf
-                rr += 2 * N
+                Tax = Theta[wk, axis, :]
+                fr = free[wk, axis]
+                A[rr: rr + nw, :nz2] = Tax
+                lo[rr: rr + nw], hi[rr: rr + nw] = -np.inf, hi_b - fr
+                A[rr + nw: rr + 2 * nw, :nz2] = Tax
+                lo[rr + nw: rr + 2 * nw], hi[rr + nw: rr + 2 * nw] = lo_b - fr, np.inf
+                rr += 2 * nw
         lo[-1], hi[-1] = 0.0, np.inf
         t_qp = time.perf_counter()
         solver = self._solver
