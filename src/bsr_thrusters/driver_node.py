@@ -1,0 +1,303 @@
+"""The thruster driver node (``thruster_driver``): wrench -> four thrusts -> PWM, with a watchdog.
+
+Subscribes
+    ``cmd/wrench`` (``geometry_msgs/WrenchStamped``: ``force.x`` = Fu [N], ``torque.z`` = Fr
+    [N*m], ``base_link``).
+Publishes (every output stamped with the wrench's ``header.stamp``)
+    ``thrusters/command`` (``sensor_msgs/JointState``: names ``thrusters.names``, ``effort`` =
+    thrust [N] after allocation within the thruster limits, :mod:`bsr_thrusters.allocation`),
+    ``thrusters/pwm`` (``std_msgs/UInt16MultiArray``: pulse width [us] per thruster,
+    :mod:`bsr_thrusters.pwm`), ``thrusters/wrench_applied`` (``geometry_msgs/WrenchStamped``:
+    ``E @ thrusts``, the wrench those thrusts really give) and ``/diagnostics``.
+
+Neutral (every thrust 0, every pulse neutral)
+    * at start, until the first valid wrench (nothing is published before it: in lockstep sim
+      time a command is an answer to the simulator);
+    * when a wrench has a non-finite component (any of the six): a neutral command is published
+      at once, stamped with that wrench's stamp;
+    * when the last valid wrench is older than ``driver.cmd_timeout_s`` on the **steady** clock
+      (checked every ``driver.watchdog_period_s`` by a steady-clock timer, so a frozen
+      ``/clock`` cannot keep a thruster running): a neutral command is published once, stamped
+      with the latest known time (the later of the last wrench stamp and the node clock).
+
+    The reason is the diagnostics' message (level WARN while neutral after a fault).
+
+Backends (``driver.backend``)
+    ``sim``: the topics above are the whole output (the simulator consumes
+    ``thrusters/command``). ``serial``: the pulses go to the STM32 through
+    :class:`bsr_thrusters.serial_link.SerialLink` when that module is part of the build
+    (parameters ``serial.*``); otherwise the node refuses to start saying so.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import MultiArrayDimension, UInt16MultiArray
+
+from bsr_model.config import ConfigError, Param, validate
+from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, stamp_to_ns, to_stamp
+from bsr_ros.node_main import run
+from bsr_ros.params import declare_and_validate
+from bsr_ros.qos import command_qos, diagnostics_qos
+
+from .allocation import ALLOCATION_PARAMS, AllocationSettings, Allocator
+from .geometry import THRUSTER_PARAMS, ThrusterGeometry
+from .pwm import PWM_PARAMS, PwmMap, PwmSettings
+
+try:  # the serial backend is optional in a build
+    from . import serial_link as _serial_link
+except ImportError:  # pragma: no cover - depends on the build
+    _serial_link = None  # type: ignore[assignment]
+
+__all__ = ["DRIVER_PARAMS", "NODE_NAME", "DriverNode", "DriverSettings", "main",
+           "wrench_from_msg"]
+
+NODE_NAME = "thruster_driver"
+
+#: Declared driver parameters.
+DRIVER_PARAMS: tuple[Param, ...] = (
+    Param("driver.backend", "sim", "where the thrusts go: sim (topics only) or serial (STM32 "
+          "over the serial link)", kind="str", choices=("sim", "serial")),
+    Param("driver.cmd_timeout_s", 0.25, "a wrench older than this on the steady clock brings "
+          "every thruster to neutral [s]", lo=0.01, hi=10.0),
+    Param("driver.watchdog_period_s", 0.02, "period of the steady-clock watchdog check [s]",
+          lo=0.001, hi=1.0),
+    Param("driver.diagnostics_period_s", 1.0, "period of the /diagnostics status [s]",
+          lo=0.05, hi=60.0),
+)
+
+
+@dataclass(frozen=True)
+class DriverSettings:
+    """Frozen driver settings (meanings: :data:`DRIVER_PARAMS`).
+
+    Attributes
+    ----------
+    backend : {"sim", "serial"}
+    cmd_timeout_s : float
+        Command age [s] (steady clock) beyond which the thrusters go neutral.
+    watchdog_period_s : float
+        Watchdog check period [s]; must be below ``cmd_timeout_s``.
+    diagnostics_period_s : float
+        Diagnostics period [s].
+    """
+
+    backend: str = "sim"
+    cmd_timeout_s: float = 0.25
+    watchdog_period_s: float = 0.02
+    diagnostics_period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        flat = {f"driver.{k}": getattr(self, k) for k in (
+            "backend", "cmd_timeout_s", "watchdog_period_s", "diagnostics_period_s")}
+        validate(DRIVER_PARAMS, flat, where="DriverSettings")
+        if self.watchdog_period_s >= self.cmd_timeout_s:
+            raise ConfigError(
+                f"parameter 'driver.watchdog_period_s' = {self.watchdog_period_s} must be "
+                f"below 'driver.cmd_timeout_s' = {self.cmd_timeout_s}")
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], where: str = "") -> DriverSettings:
+        """Build from dotted names (``driver.*``); other keys are ignored."""
+        mine = {k: v for k, v in values.items() if k.startswith("driver.")}
+        c = validate(DRIVER_PARAMS, mine, where=where)
+        return cls(**{k.split(".", 1)[1]: v for k, v in c.items()})
+
+
+def wrench_from_msg(msg: Any) -> tuple[float, float] | None:
+    """``(Fu [N], Fr [N*m])`` of a ``geometry_msgs/WrenchStamped``; ``None`` if any of its six
+    components is not finite (a corrupt command)."""
+    f, t = msg.wrench.force, msg.wrench.torque
+    comps = (f.x, f.y, f.z, t.x, t.y, t.z)
+    if not all(math.isfinite(float(c)) for c in comps):
+        return None
+    return float(f.x), float(t.z)
+
+
+class DriverNode(Node):
+    """The ``thruster_driver`` node (see the module docstring)."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        specs = DRIVER_PARAMS + THRUSTER_PARAMS + ALLOCATION_PARAMS + PWM_PARAMS
+        if _serial_link is not None:
+            specs = specs + tuple(_serial_link.SERIAL_PARAMS)
+        values = declare_and_validate(self, specs)
+        self.settings = s = DriverSettings.from_flat(values)
+        self.geometry = ThrusterGeometry.from_flat(values)
+        self.allocator = Allocator(self.geometry, AllocationSettings.from_flat(values))
+        self.pwm = PwmMap(PwmSettings.from_flat(values))
+        if self.pwm.n != self.geometry.n:
+            raise ConfigError(f"the PWM tables are for {self.pwm.n} thrusters but "
+                              f"'thrusters.names' has {self.geometry.n}")
+        if not self.pwm.covers(self.geometry.t_min, self.geometry.t_max):
+            lo, hi = self.pwm.thrust_limits
+            raise ConfigError(
+                f"the PWM tables reach only [{lo.tolist()}, {hi.tolist()}] N within "
+                f"pwm.min_us..pwm.max_us, less than 'thrusters.t_min_n'..'thrusters.t_max_n' "
+                f"= [{self.geometry.t_min.tolist()}, {self.geometry.t_max.tolist()}] N")
+        self._link = None
+        if s.backend == "serial":
+            if _serial_link is None:
+                raise ConfigError("parameter 'driver.backend' = 'serial': the serial backend "
+                                  "is not available in this build (use 'sim')")
+            self._link = _serial_link.SerialLink(_serial_link.SerialSettings.from_flat(values))
+            self._link.start()
+
+        self._pub_cmd = self.create_publisher(JointState, "thrusters/command", command_qos())
+        self._pub_pwm = self.create_publisher(UInt16MultiArray, "thrusters/pwm", command_qos())
+        self._pub_applied = self.create_publisher(WrenchStamped, "thrusters/wrench_applied",
+                                                  command_qos())
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
+                                               diagnostics_qos())
+        self.create_subscription(WrenchStamped, "cmd/wrench", self._on_wrench, command_qos())
+
+        # state
+        self._active = False            # a valid, fresh wrench is being applied
+        self._cmd_at: float | None = None  # time.monotonic() of the last valid wrench
+        self._last_stamp_ns: int | None = None
+        self._thrusts = np.zeros(self.geometry.n)
+        self._reason = "no command yet"
+        # counters (diagnostics)
+        self.commands = 0
+        self.rejected = 0
+        self.timeouts = 0
+        self.not_exact = 0
+        self._worst_age = 0.0
+
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(s.watchdog_period_s, self._on_watchdog, clock=steady)
+        self.create_timer(s.diagnostics_period_s, self._publish_diagnostics, clock=steady)
+        self.get_logger().info(
+            f"backend {s.backend}, cmd timeout {s.cmd_timeout_s} s, priority "
+            f"'{self.allocator.settings.priority}', thrusters {list(self.geometry.names)}")
+
+    # ------------------------------------------------------------------ output
+    def _emit(self, stamp: Any, thrusts: np.ndarray, pulses: np.ndarray,
+              wrench: np.ndarray) -> None:
+        cmd = JointState()
+        cmd.header.stamp = stamp
+        cmd.header.frame_id = "base_link"
+        cmd.name = list(self.geometry.names)
+        cmd.effort = [float(t) for t in thrusts]
+        pwm = UInt16MultiArray()
+        pwm.layout.dim = [MultiArrayDimension(label="thruster", size=len(pulses),
+                                              stride=len(pulses))]
+        pwm.data = [int(p) for p in pulses]
+        applied = WrenchStamped()
+        applied.header.stamp = stamp
+        applied.header.frame_id = "base_link"
+        applied.wrench.force.x = float(wrench[0])
+        applied.wrench.torque.z = float(wrench[1])
+        if self._link is not None:
+            self._link.send(pulses.tolist(), armed=bool(np.any(thrusts != 0.0)))
+        self._pub_cmd.publish(cmd)
+        self._pub_pwm.publish(pwm)
+        self._pub_applied.publish(applied)
+
+    def _go_neutral(self, stamp: Any, reason: str) -> None:
+        self._active = False
+        self._reason = reason
+        self._thrusts = np.zeros(self.geometry.n)
+        self._emit(stamp, self._thrusts, self.pwm.neutral(), np.zeros(2))
+        self._publish_diagnostics()
+
+    def _latest_stamp(self) -> Any:
+        now_ns = self.get_clock().now().nanoseconds
+        if self._last_stamp_ns is not None and self._last_stamp_ns > now_ns:
+            now_ns = self._last_stamp_ns
+        return to_stamp(int(now_ns))
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        stamp = msg.header.stamp
+        self._last_stamp_ns = max(self._last_stamp_ns or 0, stamp_to_ns(stamp))
+        w = wrench_from_msg(msg)
+        if w is None:
+            self.rejected += 1
+            self._cmd_at = None
+            f, t = msg.wrench.force, msg.wrench.torque
+            self.get_logger().warning(
+                f"non-finite wrench (force {f.x}, {f.y}, {f.z}; torque {t.x}, {t.y}, {t.z}): "
+                f"thrusters neutral", throttle_duration_sec=2.0)
+            self._go_neutral(stamp, "neutral: non-finite wrench")
+            return
+        alloc = self.allocator.allocate(w)
+        self.commands += 1
+        if not alloc.exact:
+            self.not_exact += 1
+        self._cmd_at = time.monotonic()
+        self._active = True
+        self._reason = "active" if alloc.exact else "active (wrench beyond the thrusters' reach)"
+        self._thrusts = alloc.thrusts
+        self._emit(stamp, alloc.thrusts, self.pwm.to_pulse(alloc.thrusts), alloc.wrench)
+
+    def _on_watchdog(self) -> None:
+        if not self._active or self._cmd_at is None:
+            if self._link is not None:  # keep the firmware fed with neutral
+                self._link.send(self.pwm.neutral().tolist(), armed=False)
+            return
+        age = time.monotonic() - self._cmd_at
+        if age > self.settings.cmd_timeout_s:
+            self.timeouts += 1
+            self._worst_age = max(self._worst_age, age)
+            self.get_logger().warning(
+                f"no wrench for {age:.3f} s (timeout {self.settings.cmd_timeout_s} s): "
+                f"thrusters neutral", throttle_duration_sec=2.0)
+            self._go_neutral(self._latest_stamp(),
+                             f"neutral: command timeout (age {age:.3f} s > "
+                             f"{self.settings.cmd_timeout_s} s)")
+
+    def _status(self) -> Any:
+        level = "OK"
+        if self._reason.startswith("neutral:"):
+            level = "WARN"
+        values: dict[str, Any] = {
+            "backend": self.settings.backend, "state": "active" if self._active else "neutral",
+            "commands": self.commands, "rejected_non_finite": self.rejected,
+            "timeouts": self.timeouts, "not_achievable": self.not_exact,
+            "cmd_timeout_s": self.settings.cmd_timeout_s,
+            "thrusts_n": " ".join(f"{t:.4g}" for t in self._thrusts),
+        }
+        if self._cmd_at is not None:
+            values["cmd_age_s"] = time.monotonic() - self._cmd_at
+        if self._link is not None:
+            st = self._link.stats()
+            values.update({"link_state": st.state.value, "frames_sent": st.frames_sent,
+                           "link_errors": st.write_errors, "link_last_error": st.last_error})
+            if st.state.value != "up" and level == "OK":
+                level = "WARN"
+        return make_diagnostic_status(self.get_fully_qualified_name(), level, self._reason,
+                                      values, hardware_id=f"bsr_thrusters/{self.settings.backend}")
+
+    def _publish_diagnostics(self) -> None:
+        self._pub_diag.publish(make_diagnostic_array(self.get_clock().now(), [self._status()]))
+
+    def destroy_node(self) -> None:
+        """Close the serial link (if any), then the node."""
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point: ``bsr-thruster-driver --ros-args --params-file FILE -r __ns:=/bsr``."""
+    run(DriverNode, args)
+
+
+if __name__ == "__main__":
+    main()
