@@ -1,0 +1,199 @@
+"""Global camera model: hand-decoded projections, distortion round trips, field of view, I/O."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from bsr_localization.camera import (
+    CAMERA_PARAMS,
+    TABLE2_DISTORTION,
+    CameraModel,
+    CameraSettings,
+    load_calibration_yaml,
+)
+from bsr_model.config import ConfigError
+
+FX, FY, CX, CY, SKEW = 551.746, 550.579, 370.092, 220.353, 0.238
+
+
+def _pinhole(**kw) -> CameraModel:
+    return CameraModel(CameraSettings(distortion=(0.0,) * 5, **kw))
+
+
+def test_defaults_are_table2_intrinsics() -> None:
+    s = CameraSettings()
+    assert (s.fx, s.fy, s.cx, s.cy, s.skew) == (FX, FY, CX, CY, SKEW)
+    assert s.height_m == 2.6
+    assert TABLE2_DISTORTION == (0.103, -1.330, 1.223e-4, -0.002, 3.596)
+    # the default keeps Table 2's tangential terms (the radial ones: see the module docstring)
+    assert s.distortion[2:4] == TABLE2_DISTORTION[2:4]
+
+
+def test_hand_decoded_pinhole_projection() -> None:
+    # camera over (1.21, 1.87) at 2.6 m, marker plane 0.5 m: depth 2.1 m. A point 0.42 m
+    # along +x and 0.21 m along -y of the axis has normalized (0.42/2.1, 0.21/2.1) = (0.2, 0.1)
+    # (image v grows towards -y), so u = 551.746*0.2 + 0.238*0.1 + 370.092 = 480.4650 and
+    # v = 550.579*0.1 + 220.353 = 275.4109.
+    cam = _pinhole()
+    px = cam.project([1.21 + 0.42, 1.87 - 0.21, 0.5])
+    np.testing.assert_allclose(px, [[480.4650, 275.4109]], atol=1e-9)
+    np.testing.assert_allclose(cam.pixel_to_pool(px), [[1.63, 1.66]], atol=1e-12)
+    # the optical axis' foot point lands on the principal point, at any height
+    np.testing.assert_allclose(cam.project([[1.21, 1.87, 0.0], [1.21, 1.87, 1.0]]),
+                               [[CX, CY], [CX, CY]], atol=1e-9)
+
+
+def test_hand_decoded_camera_yaw() -> None:
+    # yaw 90 deg: image u runs along pool +y, image v along pool +x
+    cam = _pinhole(yaw_rad=math.pi / 2)
+    px = cam.project([1.21 + 0.21, 1.87 + 0.42, 0.5])
+    np.testing.assert_allclose(px, [[FX * 0.2 + SKEW * 0.1 + CX, FY * 0.1 + CY]], atol=1e-9)
+
+
+def test_hand_decoded_table2_distortion() -> None:
+    # normalized ideal point (0.5, 0) through Table 2's plumb_bob, written out by hand:
+    k1, k2, p1, p2, k3 = TABLE2_DISTORTION
+    x, y = 0.5, 0.0
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3  # 0.9988125
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)  # 0.49790625
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y  # 3.0575e-5
+    assert radial == pytest.approx(0.9988125)
+    cam = CameraModel(CameraSettings(distortion=TABLE2_DISTORTION, image_width=740,
+                                     image_height=440))
+    px = cam.project([1.21 + 0.5 * 2.1, 1.87 - 0.0, 0.5])
+    np.testing.assert_allclose(px, [[FX * xd + SKEW * yd + CX, FY * yd + CY]], atol=1e-9)
+
+
+@pytest.mark.parametrize("table2", [False, True])
+def test_pixel_to_pool_inverts_project_over_the_image(table2: bool) -> None:
+    if table2:  # Table 2's full polynomial on the image it was calibrated for
+        s = CameraSettings(distortion=TABLE2_DISTORTION, image_width=740, image_height=440,
+                           position_m=(1.75, 1.25))
+    else:
+        s = CameraSettings()
+    cam = CameraModel(s)
+    u, v = np.meshgrid(np.linspace(0, s.image_width - 1, 41), np.linspace(0, s.image_height - 1,
+                                                                           31))
+    px = np.column_stack([u.ravel(), v.ravel()])
+    for z in (0.0, 0.5, 1.0):
+        xy = cam.pixel_to_pool(px, z)
+        assert np.all(np.isfinite(xy))
+        back = cam.project(np.column_stack([xy, np.full(len(xy), z)]))
+        np.testing.assert_allclose(back, px, atol=1e-6)
+
+
+def test_undistortion_needs_more_than_opencv_default_iterations() -> None:
+    # OpenCV's default criteria stop after 5 iterations; near Table 2's field corners that is
+    # visibly wrong, which is why the model iterates to convergence.
+    s = CameraSettings(distortion=TABLE2_DISTORTION, image_width=740, image_height=440)
+    cam = CameraModel(s)
+    corner = np.array([[0.0, 0.0]])
+    default = cv2.undistortPoints(corner.reshape(1, 1, 2), cam._K_cv, cam.dist).reshape(2)
+    good = cam.undistort_normalized(corner)[0]
+    assert np.linalg.norm(default - good) > 1e-3
+    np.testing.assert_allclose(cam.distort_normalized(good[None]),
+                               [[(0 - CX - SKEW * (-CY / FY)) / FX, -CY / FY]], atol=1e-12)
+
+
+def test_project_agrees_with_numpy_distortion_model() -> None:
+    cam = CameraModel(CameraSettings(distortion=TABLE2_DISTORTION, image_width=740,
+                                     image_height=440))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.7, 0.7, (200, 2))
+    pts = cam.center + np.column_stack([xy * 2.1, np.full(200, 2.1)]) @ cam.R_wc.T
+    d = cam.distort_normalized(xy)
+    expected = np.column_stack([FX * d[:, 0] + SKEW * d[:, 1] + CX, FY * d[:, 1] + CY])
+    np.testing.assert_allclose(cam.project(pts), expected, atol=1e-6)
+
+
+def test_whole_pool_in_view_at_the_marker_plane() -> None:
+    cam = CameraModel()
+    assert cam.pool_in_view(margin_px=20)  # default marker plane, 0.5 m
+    assert cam.pool_in_view(0.0, margin_px=20)  # floor
+    assert cam.pool_in_view(0.65)
+    assert not cam.pool_in_view(0.8)  # closer to the camera the pool outgrows the image
+    assert cam.ground_sample_distance() == pytest.approx(2.1 / FX)
+
+
+def test_points_behind_the_camera_are_nan() -> None:
+    cam = CameraModel()
+    px = cam.project([[1.0, 1.0, 3.0], [1.0, 1.0, 0.5]])
+    assert np.all(np.isnan(px[0])) and np.all(np.isfinite(px[1]))
+    with pytest.raises(ValueError, match="below the camera"):
+        cam.pixel_to_pool([[10.0, 10.0]], plane_z=2.7)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        cam.project([[1.0, 2.0]])
+
+
+def test_non_monotone_distortion_over_the_image_is_refused() -> None:
+    # barrel k1 = -0.5 folds back at r = 0.816 (r_d = 0.544), inside a 1024 x 768 image
+    with pytest.raises(ConfigError, match="camera.distortion.*cannot be inverted"):
+        CameraSettings(distortion=(-0.5, 0.0, 0.0, 0.0, 0.0))
+    # the same lens is fine on a small image that stays inside r_d < 0.54
+    CameraSettings(distortion=(-0.5, 0.0, 0.0, 0.0, 0.0), image_width=500, image_height=300,
+                   cx=250.0, cy=150.0)
+
+
+def test_settings_validation_names_the_key() -> None:
+    with pytest.raises(ConfigError, match="camera.marker_height_m"):
+        CameraSettings(marker_height_m=2.6)
+    with pytest.raises(ConfigError, match="camera.distortion"):
+        CameraSettings.from_flat({"camera.distortion": [0.1, 0.2]})
+    with pytest.raises(ConfigError, match="unknown parameter 'camera.fxx'"):
+        CameraSettings.from_flat({"camera.fxx": 1.0})
+    with pytest.raises(ConfigError, match="camera.image_width"):
+        CameraSettings.from_flat({"camera.image_width": 640.5})
+    assert {p.name for p in CAMERA_PARAMS} == set(CameraSettings().to_flat())
+
+
+def test_camera_info_round_trip() -> None:
+    cam = CameraModel()
+    info = cam.to_camera_info()
+    assert info["distortion_model"] == "plumb_bob"
+    assert (info["width"], info["height"]) == (1024, 768)
+    assert info["k"] == [FX, SKEW, CX, 0.0, FY, CY, 0.0, 0.0, 1.0]
+    assert info["p"] == [FX, SKEW, CX, 0.0, 0.0, FY, CY, 0.0, 0.0, 0.0, 1.0, 0.0]
+    assert info["r"] == [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+    assert len(info["d"]) == 5
+    other = CameraSettings(position_m=(1.0, 1.0))
+    back = CameraSettings.from_camera_info(info, base=other)
+    assert back == other.replace(distortion=tuple(info["d"]))
+    with pytest.raises(ConfigError, match="plumb_bob"):
+        CameraSettings.from_camera_info({**info, "distortion_model": "equidistant"})
+    with pytest.raises(ConfigError, match="lacks field 'k'"):
+        CameraSettings.from_camera_info({"distortion_model": "plumb_bob"})
+
+
+def test_calibration_yaml(tmp_path: Path) -> None:
+    path = tmp_path / "camera.yaml"
+    path.write_text(
+        "image_width: 800\nimage_height: 600\ncamera_name: global\n"
+        "camera_matrix: {rows: 3, cols: 3, data: [600.0, 0.0, 400.0, 0.0, 601.0, 300.0, 0, 0, 1]}\n"
+        "distortion_model: plumb_bob\n"
+        "distortion_coefficients: {rows: 1, cols: 5, data: [0.01, -0.02, 0.0, 0.0, 0.0]}\n"
+        "rectification_matrix: {rows: 3, cols: 3, data: [1, 0, 0, 0, 1, 0, 0, 0, 1]}\n"
+    )
+    s = CameraSettings.from_calibration_yaml(path, base=CameraSettings(height_m=3.0))
+    assert (s.fx, s.fy, s.cx, s.cy, s.skew) == (600.0, 601.0, 400.0, 300.0, 0.0)
+    assert (s.image_width, s.image_height, s.height_m) == (800, 600, 3.0)
+    assert s.distortion == (0.01, -0.02, 0.0, 0.0, 0.0)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("image_width: 800\nimage_height: 600\n")
+    with pytest.raises(ConfigError, match="lacks 'camera_matrix'"):
+        load_calibration_yaml(bad)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_calibration_yaml(tmp_path / "missing.yaml")
+
+
+def test_ros_parameter_file(tmp_path: Path) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text("/**:\n  ros__parameters:\n    camera:\n      height_m: 2.8\n"
+                    "localizer:\n  ros__parameters:\n    camera:\n      position_m: [1.5, 1.5]\n")
+    s = CameraSettings.from_yaml(path, "localizer")
+    assert s.height_m == 2.8 and s.position_m == (1.5, 1.5)
