@@ -1,0 +1,322 @@
+"""The controller node (``controller``): answers each new odometry with a wrench.
+
+Subscribes
+    ``reference/trajectory`` (``trajectory_msgs/MultiDOFJointTrajectory``, latched QoS): the
+    whole timed reference, rebuilt with :func:`bsr_mpc.trajectory_node.reference_from_msg`
+    (piecewise-linear through the samples, heading unwrapped). A new message replaces the
+    reference and resets the controller.
+    ``odom`` (``nav_msgs/Odometry``): pose in ``pool``, twist (u, r) in ``base_link``.
+Publishes
+    ``cmd/wrench`` (``geometry_msgs/WrenchStamped``): ``force.x`` = Fu [N], ``torque.z`` = Fr
+    [N*m], ``header.stamp`` copied from the odometry it answers, ``frame_id = "base_link"``.
+    ``controller/predicted_path`` (``nav_msgs/Path``, frame ``pool``): the MPC's predicted
+    states over the horizon, pose k stamped odometry stamp + k T (not for backstepping).
+    ``/diagnostics``: state, last solve time, solver status, what was applied, iterations,
+    slack, counters of fallbacks / stale / invalid / ignored odometry; every
+    ``controller.diagnostics_period_s`` on the steady clock and at once on each fault.
+
+Per odometry (in arrival order):
+
+* stamp not newer than the last answered one: ignored (counted);
+* otherwise it is answered. ``t`` = odometry stamp - reference ``header.stamp`` [s];
+* zero wrench while there is no reference or ``t < 0`` (before the start);
+* zero wrench for a non-finite odometry (reported in the diagnostics);
+* else ``tau = ctrl.step(t, x, reference)`` (``controller.type``: improved | traditional |
+  backstepping, see :func:`bsr_sim.runner.make_controller`). A failed solve's shifted-plan
+  fallback is applied as the core returns it; its *neutral* fallback is replaced by a zero
+  wrench. Both are reported.
+
+Watchdog: a steady-clock timer checks the age of the last answered odometry (receipt time on
+the steady clock, so a frozen ``/clock`` cannot hide it). Older than
+``controller.stale_odom_s``: one zero wrench (stamped with the node clock) and a WARN
+diagnostic saying the odometry is stale; normal answers resume with the next new odometry.
+
+Whenever a zero wrench replaces the controller's output, the controller is reset with zero
+previous input, so its increment limits start again from what was really commanded.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from nav_msgs.msg import Odometry, Path
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from bsr_model.config import ConfigError, Param, validate
+from bsr_model.params import MODEL_PARAMS, ModelParams
+from bsr_mpc.backstepping import BACKSTEPPING_PARAMS, BacksteppingSettings
+from bsr_mpc.mpc import MPC_PARAMS, MpcSettings
+from bsr_mpc.trajectories import Trajectory
+from bsr_mpc.trajectory_node import reference_from_msg
+from bsr_ros.convert import (
+    make_diagnostic_array,
+    make_diagnostic_status,
+    make_path,
+    ns_to_stamp,
+    odometry_to_state,
+    stamp_to_ns,
+)
+from bsr_ros.node_main import run
+from bsr_ros.params import declare_and_validate
+from bsr_ros.qos import command_qos, diagnostics_qos, latched_qos, sensor_qos
+
+__all__ = ["CONTROLLER_NODE_PARAMS", "NODE_NAME", "ControllerNode", "ControllerNodeSettings",
+           "main"]
+
+NODE_NAME = "controller"
+_NS = 1_000_000_000
+CONTROLLER_TYPES = ("improved", "traditional", "backstepping")
+
+#: Parameters of the controller node (besides mpc.*, backstepping.*, model.* and limits.*).
+CONTROLLER_NODE_PARAMS: tuple[Param, ...] = (
+    Param("controller.type", "improved", "controller: improved MPC, traditional MPC or "
+          "backstepping", kind="str", choices=CONTROLLER_TYPES),
+    Param("controller.stale_odom_s", 0.25, "odometry older than this (steady clock) is stale: "
+          "zero wrench [s]", lo=1e-3, hi=60.0),
+    Param("controller.diagnostics_period_s", 0.5, "period of the /diagnostics status "
+          "(steady clock) [s]", lo=0.01, hi=60.0),
+)
+
+
+@dataclass(frozen=True)
+class ControllerNodeSettings:
+    """Frozen, validated settings of the controller node.
+
+    Attributes
+    ----------
+    type : str
+        ``improved``, ``traditional`` or ``backstepping``.
+    stale_odom_s : float
+        Odometry age (steady clock) beyond which the wrench is zeroed [s].
+    diagnostics_period_s : float
+        Diagnostics period (steady clock) [s].
+    """
+
+    type: str = "improved"
+    stale_odom_s: float = 0.25
+    diagnostics_period_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        validate(CONTROLLER_NODE_PARAMS,
+                 {f"controller.{k}": v for k, v in self.__dict__.items()},
+                 where="ControllerNodeSettings")
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], where: str = "") -> ControllerNodeSettings:
+        """Build from dotted names (``controller.*``); other prefixes are ignored."""
+        mine = {k: v for k, v in values.items() if k.startswith("controller.")}
+        checked = validate(CONTROLLER_NODE_PARAMS, mine, where=where)
+        return cls(**{k[len("controller."):]: v for k, v in checked.items()})
+
+
+class ControllerNode(Node):
+    """The ``controller`` node (see the module docstring)."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs: Any) -> None:
+        from bsr_sim.runner import make_controller
+
+        super().__init__(NODE_NAME, **kwargs)
+        specs = CONTROLLER_NODE_PARAMS + MPC_PARAMS + BACKSTEPPING_PARAMS + MODEL_PARAMS
+        values = declare_and_validate(self, specs)
+        self.model = ModelParams.from_flat(values)
+        self.settings = s = ControllerNodeSettings.from_flat(values)
+        try:
+            self.mpc_settings = MpcSettings.from_flat(values)
+        except ConfigError:
+            raise
+        except ValueError as exc:  # cross-field checks (nc <= np, wall margin)
+            raise ConfigError(str(exc)) from exc
+        self.bs_settings = BacksteppingSettings.from_flat(values)
+        self.ctrl = make_controller(s.type, self.model, self.mpc_settings, self.bs_settings)
+
+        self.reference: Trajectory | None = None
+        self.ref_start_ns = 0
+        self._last_stamp_ns: int | None = None
+        self._last_rx: float | None = None  # steady clock [s] of the last answered odometry
+        self._stale = False
+        self._zeroed = True  # the last command sent was a replacement zero wrench
+        # diagnostics state
+        self.state = "waiting for odometry"
+        self.last_info: Any = None
+        self.counts = {"answered": 0, "ignored_old_stamp": 0, "invalid_odometry": 0,
+                       "stale_events": 0, "fallback_plan": 0, "fallback_neutral": 0,
+                       "before_start": 0, "no_reference": 0, "bad_reference": 0}
+        self._max_compute_s = 0.0
+        self._last_reason = ""
+
+        self._pub_wrench = self.create_publisher(WrenchStamped, "cmd/wrench", command_qos())
+        self._pub_pred = self.create_publisher(Path, "controller/predicted_path", sensor_qos(1))
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
+                                               diagnostics_qos())
+        self.create_subscription(MultiDOFJointTrajectory, "reference/trajectory",
+                                 self._on_reference, latched_qos())
+        self.create_subscription(Odometry, "odom", self._on_odom, sensor_qos())
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        watch = min(0.05, s.stale_odom_s / 4.0)
+        self.create_timer(watch, self._on_watchdog, clock=self._steady)
+        self.create_timer(s.diagnostics_period_s, self._publish_diagnostics, clock=self._steady)
+        self.get_logger().info(
+            f"controller '{s.type}', T = {self.model.T} s, drag '{self.model.drag}', stale "
+            f"odometry after {s.stale_odom_s} s")
+
+    # ------------------------------------------------------------------ inputs
+    def _on_reference(self, msg: Any) -> None:
+        try:
+            start_ns, ref = reference_from_msg(msg)
+        except ValueError as exc:
+            self.counts["bad_reference"] += 1
+            self._last_reason = f"rejected reference: {exc}"
+            self.get_logger().error(self._last_reason)
+            self._publish_diagnostics(level="ERROR", message=self._last_reason)
+            return
+        self.reference, self.ref_start_ns = ref, start_ns
+        self._reset_controller()
+        self.get_logger().info(
+            f"reference: {len(ref.times)} points, {ref.duration:.2f} s, start at "
+            f"{start_ns / _NS:.3f} s")
+
+    def _reset_controller(self) -> None:
+        self.ctrl.reset()
+        self._zeroed = True
+
+    def _on_odom(self, msg: Any) -> None:
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+            self.counts["ignored_old_stamp"] += 1
+            return
+        self._last_stamp_ns = stamp_ns
+        self._last_rx = time.monotonic()
+        if self._stale:
+            self._stale = False
+            self.get_logger().info("odometry resumed")
+        self.counts["answered"] += 1
+        try:
+            x = odometry_to_state(msg)
+        except ValueError as exc:
+            x, why = None, str(exc)
+        else:
+            why = f"non-finite state {x.tolist()}"
+        if x is None or not np.all(np.isfinite(x)):
+            self.counts["invalid_odometry"] += 1
+            self._answer_zero(msg.header.stamp, "invalid odometry", f"invalid odometry: {why}",
+                              level="WARN")
+            return
+        if self.reference is None:
+            self.counts["no_reference"] += 1
+            self._answer_zero(msg.header.stamp, "waiting for reference")
+            return
+        t = (stamp_ns - self.ref_start_ns) / _NS
+        if t < 0.0:
+            self.counts["before_start"] += 1
+            self._answer_zero(msg.header.stamp, f"waiting for the start (in {-t:.2f} s)")
+            return
+        tau, info = self.ctrl.step(t, x, self.reference)
+        self.last_info = info
+        self._max_compute_s = max(self._max_compute_s, info.compute_s)
+        if info.applied in ("fallback_plan", "fallback_neutral"):
+            self.counts[info.applied] += 1
+            reason = (f"solver status '{info.status}' at t = {t:.2f} s: applying "
+                      f"{info.applied.replace('_', ' ')}")
+            self._last_reason = reason
+            self.get_logger().warning(reason, throttle_duration_sec=1.0)
+            if info.applied == "fallback_neutral":
+                self._answer_zero(msg.header.stamp, "fallback neutral", reason, level="WARN")
+                return
+            self.state = "fallback plan"
+            self._publish_diagnostics(level="WARN", message=reason)
+        else:
+            self.state = "tracking"
+        if not np.all(np.isfinite(tau)):  # the core promises finite output; never pass NaN on
+            self._answer_zero(msg.header.stamp, "invalid output",
+                              f"controller returned {tau.tolist()}", level="ERROR")
+            return
+        self._zeroed = False
+        self._publish_wrench(msg.header.stamp, float(tau[0]), float(tau[1]))
+        pred = np.asarray(info.predicted)
+        if pred.ndim == 2 and pred.shape[0] > 0:
+            T_ns = round(self.model.T * _NS)
+            stamps = [ns_to_stamp(stamp_ns + (k + 1) * T_ns) for k in range(pred.shape[0])]
+            self._pub_pred.publish(make_path(msg.header.stamp, pred[:, :3], frame_id="pool",
+                                             stamps=stamps))
+
+    # ------------------------------------------------------------------ outputs
+    def _publish_wrench(self, stamp: Any, fu: float, fr: float) -> None:
+        w = WrenchStamped()
+        w.header.stamp = stamp
+        w.header.frame_id = "base_link"
+        w.wrench.force.x = fu
+        w.wrench.torque.z = fr
+        self._pub_wrench.publish(w)
+
+    def _answer_zero(self, stamp: Any, state: str, reason: str = "",
+                     level: str | None = None) -> None:
+        """Zero wrench; reset the controller once when it was commanding something else."""
+        if not self._zeroed:
+            self.ctrl.reset()
+            self._zeroed = True
+        self.state = state
+        self._publish_wrench(stamp, 0.0, 0.0)
+        if level is not None:
+            self._last_reason = reason or state
+            self._publish_diagnostics(level=level, message=self._last_reason)
+
+    def _on_watchdog(self) -> None:
+        if self._last_rx is None or self._stale:
+            return
+        age = time.monotonic() - self._last_rx
+        if age > self.settings.stale_odom_s:
+            self._stale = True
+            self.counts["stale_events"] += 1
+            reason = (f"stale odometry: last received {age:.2f} s ago (limit "
+                      f"{self.settings.stale_odom_s} s), zero wrench")
+            self.get_logger().warning(reason)
+            self._answer_zero(self.get_clock().now().to_msg(), "stale odometry", reason,
+                              level="WARN")
+
+    def _publish_diagnostics(self, level: str | None = None, message: str | None = None) -> None:
+        if level is None:
+            level = "WARN" if self._stale else "OK"
+            message = self.state if not self._stale else self._last_reason
+        info = self.last_info
+        values: dict[str, Any] = {
+            "controller": self.settings.type,
+            "state": "stale odometry" if self._stale else self.state,
+            "reference": "none" if self.reference is None
+            else f"{self.reference.duration:.2f} s from {self.ref_start_ns / _NS:.3f} s",
+        }
+        if self._last_stamp_ns is not None and self.reference is not None:
+            values["t_ref_s"] = (self._last_stamp_ns - self.ref_start_ns) / _NS
+        if self._last_rx is not None:
+            values["odom_age_s"] = time.monotonic() - self._last_rx
+        if info is not None:
+            values.update({
+                "solver_status": info.status, "applied": info.applied,
+                "iterations": info.iterations, "slack": info.slack,
+                "solve_ms": info.compute_s * 1e3, "qp_ms": info.qp_s * 1e3,
+                "max_solve_ms": self._max_compute_s * 1e3, "clipped": info.clipped,
+            })
+        values.update(self.counts)
+        if self._last_reason:
+            values["last_fault"] = self._last_reason
+        status = make_diagnostic_status(self.get_fully_qualified_name(), level,
+                                        message or self.state, values, hardware_id="bsr_mpc")
+        self._pub_diag.publish(make_diagnostic_array(self.get_clock().now(), [status]))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point: ``bsr-controller --ros-args --params-file FILE -r __ns:=/bsr``."""
+    run(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    main()
