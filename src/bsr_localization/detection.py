@@ -13,7 +13,8 @@ Pipeline (:func:`detect`, pixel space, no camera needed):
 3. reject outer contours outside ``[min_area_px, max_area_px]``, touching the image border or
    less round than ``min_circularity`` (``4 pi A / P_hull^2``: contour area over the squared
    perimeter of its convex hull, 1 for a disc, lower for elongated or ragged blobs);
-4. of the rest, prefer blobs with a hole, then the roundest.
+4. of the rest, prefer blobs with a hole, then the roundest (:func:`detect_all` lists them
+   all, :func:`detect` returns the first).
 
 :func:`fix_from_image` then maps every point of the chosen outer contour through the camera
 model (undistortion + ray/plane intersection) into ``pool`` and takes the area centroid of the
@@ -24,8 +25,8 @@ entirely. Measured on noise-free renders: with the default (nearly distortion-fr
 both ways agree to 0.02 mm; with Table 2's full polynomial on a 740 x 440 image the naive
 alternative (undistorting the pixel centroid) is off by up to 5 mm near the image corners, the
 polygon centroid by at most 0.6 mm -- small next to 1 cm, but free to avoid. The metric area is
-checked against the marker's (``area_ratio_*``), the
-hole's centroid relative to the disc's gives the yaw.
+checked against the marker's (``area_ratio_*``; the first candidate that passes is the
+marker), the hole's centroid relative to the disc's gives the yaw.
 
 The covariance of the fix is ``diag(position_std_m^2, position_std_m^2, yaw_std_rad^2)``
 (``yaw`` variance :data:`UNKNOWN_VARIANCE` when no hole was found).
@@ -56,6 +57,7 @@ __all__ = [
     "MarkerGeometry",
     "as_mono8",
     "detect",
+    "detect_all",
     "fix_from_image",
     "polygon_centroid",
 ]
@@ -270,8 +272,8 @@ def as_mono8(image: NDArray) -> NDArray:
     raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {img.shape}")
 
 
-def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detection | None:
-    """Find the marker blob in a top-down image.
+def detect_all(image: NDArray, settings: DetectionSettings | None = None) -> list[Detection]:
+    """All blobs that pass the pixel-space checks, best first (with a hole, then roundest).
 
     Parameters
     ----------
@@ -282,8 +284,8 @@ def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detecti
 
     Returns
     -------
-    Detection or None
-        The best candidate, or ``None`` if no blob passes the checks.
+    list of Detection
+        Possibly empty; ``candidates`` of each is the list's length.
     """
     s = settings or DetectionSettings()
     gray = as_mono8(image)
@@ -291,10 +293,9 @@ def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detecti
     _, binary = cv2.threshold(gray, s.threshold, 255, cv2.THRESH_BINARY)
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
-        return None
+        return []
     hier = hierarchy[0]
-    best: tuple[tuple[int, float], Detection] | None = None
-    n_ok = 0
+    found: list[tuple[tuple[int, float], Detection]] = []
     for i, c in enumerate(contours):
         if hier[i][3] != -1:  # a hole; handled with its parent
             continue
@@ -309,7 +310,6 @@ def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detecti
         circ = 4.0 * math.pi * area / hull_perimeter**2 if hull_perimeter > 0 else 0.0
         if circ < s.min_circularity:
             continue
-        n_ok += 1
         # largest hole among the children
         hole, hole_area = None, 0.0
         j = hier[i][2]
@@ -323,14 +323,30 @@ def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detecti
         hole_c = polygon_centroid(hole_pts)[:2] if hole_pts is not None else None
         det = Detection((ux, uy), float(area), float(circ), pts.astype(float), hole_c,
                         hole_pts, 0)
-        key = (1 if hole is not None else 0, circ)
-        if best is None or key > best[0]:
-            best = (key, det)
-    if best is None:
-        return None
-    d = best[1]
-    return Detection(d.center_px, d.area_px, d.circularity, d.contour_px, d.hole_px,
-                     d.hole_contour_px, n_ok)
+        found.append(((1 if hole is not None else 0, circ), det))
+    found.sort(key=lambda kd: kd[0], reverse=True)
+    n = len(found)
+    return [Detection(d.center_px, d.area_px, d.circularity, d.contour_px, d.hole_px,
+                      d.hole_contour_px, n) for _, d in found]
+
+
+def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detection | None:
+    """The best marker candidate in a top-down image (pixel-space checks only).
+
+    Parameters
+    ----------
+    image : ndarray
+        mono8 ``(H, W)`` or bgr8 ``(H, W, 3)`` uint8.
+    settings : DetectionSettings, optional
+        Defaults to ``DetectionSettings()``.
+
+    Returns
+    -------
+    Detection or None
+        ``None`` if no blob passes the checks.
+    """
+    found = detect_all(image, settings)
+    return found[0] if found else None
 
 
 def fix_from_image(image: NDArray, camera: CameraModel,
@@ -368,9 +384,15 @@ def fix_from_image(image: NDArray, camera: CameraModel,
     if gray.shape != (camera.height, camera.width):
         raise ValueError(f"image is {gray.shape[1]}x{gray.shape[0]} px but the camera model "
                          f"expects {camera.width}x{camera.height}")
-    det = detect(gray, s)
-    if det is None:
-        return None
+    for det in detect_all(gray, s):
+        fix = _fix_from_detection(det, camera, s, m, plane_z)
+        if fix is not None:
+            return fix
+    return None
+
+
+def _fix_from_detection(det: Detection, camera: CameraModel, s: DetectionSettings,
+                        m: MarkerGeometry, plane_z: float | None) -> CameraFix | None:
     outer = camera.pixel_to_pool(det.contour_px, plane_z)
     if not np.all(np.isfinite(outer)):
         return None

@@ -1,0 +1,239 @@
+"""Marker detection on real OpenCV drawings and on frames of the simulator's camera renderer."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from bsr_localization.camera import TABLE2_DISTORTION, CameraModel, CameraSettings
+from bsr_localization.detection import (
+    UNKNOWN_VARIANCE,
+    DetectionSettings,
+    MarkerGeometry,
+    detect,
+    fix_from_image,
+)
+from bsr_model.config import ConfigError
+from bsr_sim.camera_render import RenderSettings, TopDownRenderer
+
+FX, FY, CX, CY, SKEW = 551.746, 550.579, 370.092, 220.353, 0.238
+CLEAN = RenderSettings(noise_std=0.0, blur_sigma_px=0.0)
+
+
+def _pinhole() -> CameraModel:
+    return CameraModel(CameraSettings(distortion=(0.0,) * 5))
+
+
+def _wrap(a: float) -> float:
+    return math.remainder(a, 2 * math.pi)
+
+
+def _pool_grid(n_x: int = 9, n_y: int = 7, seed: int = 0) -> np.ndarray:
+    """Poses over the whole area the robot's centre can reach (0.15 m from the walls)."""
+    rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.linspace(0.15, 3.35, n_x), np.linspace(0.15, 2.35, n_y))
+    return np.column_stack([gx.ravel(), gy.ravel(), rng.uniform(-math.pi, math.pi, gx.size)])
+
+
+def _errors(cam: CameraModel, renderer: TopDownRenderer, poses: np.ndarray):
+    pos, yaw = [], []
+    for p in poses:
+        fix = fix_from_image(renderer.render(p), cam)
+        assert fix is not None, f"marker missed at {p}"
+        pos.append(math.hypot(fix.x - p[0], fix.y - p[1]))
+        assert fix.yaw is not None, f"heading missed at {p}"
+        yaw.append(_wrap(fix.yaw - p[2]))
+    return np.array(pos), np.array(yaw)
+
+
+def _marker_image(center: tuple[float, float], radius: float, hole: tuple[float, float] | None,
+                  hole_radius: float, size: tuple[int, int] = (768, 1024)) -> np.ndarray:
+    """A marker drawn directly with OpenCV (sub-pixel centres, anti-aliased)."""
+    img = np.full(size, 60, np.uint8)
+    s = 16
+
+    def pt(c: tuple[float, float]) -> tuple[int, int]:
+        return (round(c[0] * s), round(c[1] * s))
+
+    cv2.circle(img, pt(center), round(radius * 1.6 * s), 30, -1, cv2.LINE_AA, 4)
+    cv2.circle(img, pt(center), round(radius * s), 235, -1, cv2.LINE_AA, 4)
+    if hole is not None:
+        cv2.circle(img, pt(hole), round(hole_radius * s), 30, -1, cv2.LINE_AA, 4)
+    return img
+
+
+def test_opencv_drawn_marker_decoded_by_hand() -> None:
+    # disc centre at pixel (300.25, 400.5), hole 10.5 px to the right (+u = pool +x)
+    img = _marker_image((300.25, 400.5), 21.0, (310.75, 400.5), 6.0)
+    det = detect(img)
+    assert det is not None and det.candidates == 1
+    # a binary contour's centroid is good to about 0.1 px (0.4 mm at 2.1 m)
+    np.testing.assert_allclose(det.center_px, (300.25, 400.5), atol=0.1)
+    assert det.hole_px is not None
+    np.testing.assert_allclose(det.hole_px, (310.75, 400.5), atol=0.15)
+    # through the pinhole camera by hand: y_n = (v - cy)/fy, x_n = (u - cx - skew y_n)/fx,
+    # depth 2.1 m below a camera over (1.21, 1.87); image v grows towards pool -y
+    yn = (400.5 - CY) / FY
+    xn = (300.25 - CX - SKEW * yn) / FX
+    fix = fix_from_image(img, _pinhole())
+    assert fix is not None
+    assert fix.x == pytest.approx(1.21 + 2.1 * xn, abs=4e-4)
+    assert fix.y == pytest.approx(1.87 - 2.1 * yn, abs=4e-4)
+    assert fix.yaw == pytest.approx(0.0, abs=0.02)
+    np.testing.assert_allclose(np.diag(fix.covariance), [0.003**2, 0.003**2, 0.03**2])
+
+
+def test_rendered_frame_decoded_by_hand() -> None:
+    # robot at pool (1.63, 1.66) facing +x: 0.42 m along +x and 0.21 m along -y from the
+    # optical axis at a depth of 2.1 m -> normalized (0.2, 0.1) -> pixel
+    # (551.746*0.2 + 0.238*0.1 + 370.092, 550.579*0.1 + 220.353) = (480.4650, 275.4109);
+    # the hole, 0.04 m further along +x, 0.04/2.1*551.746 = 10.5094 px to the right.
+    cam = _pinhole()
+    img = TopDownRenderer(cam, settings=CLEAN).render([1.63, 1.66, 0.0])
+    det = detect(img)
+    assert det is not None
+    np.testing.assert_allclose(det.center_px, (480.4650, 275.4109), atol=0.1)
+    assert det.hole_px is not None
+    np.testing.assert_allclose(det.hole_px, (480.4650 + 10.5094, 275.4109), atol=0.15)
+    # facing +y (pool) is facing up in the image (-v)
+    det = detect(TopDownRenderer(cam, settings=CLEAN).render([1.63, 1.66, math.pi / 2]))
+    assert det is not None and det.hole_px is not None
+    assert det.hole_px[1] == pytest.approx(275.4109 - 0.04 / 2.1 * FY, abs=0.15)
+
+
+def test_noise_free_fixes_over_the_whole_pool() -> None:
+    cam = CameraModel()
+    pos, yaw = _errors(cam, TopDownRenderer(cam, settings=CLEAN), _pool_grid())
+    rms = float(np.sqrt(np.mean(pos**2)))
+    assert rms <= 0.01 and pos.max() <= 0.01  # required; measured about 0.25 mm RMS
+    assert rms <= 0.002  # half a pixel (3.8 mm) would already be a bug
+    assert np.max(np.abs(yaw)) < 0.05
+
+
+def test_noisy_blurred_fixes_over_the_whole_pool() -> None:
+    cam = CameraModel()
+    noisy = RenderSettings(noise_std=10.0, blur_sigma_px=1.0)
+    pos, yaw = _errors(cam, TopDownRenderer(cam, settings=noisy, seed=5), _pool_grid(seed=1))
+    rms = float(np.sqrt(np.mean(pos**2)))
+    assert rms <= 0.03  # required; measured well below 1 mm
+    assert float(np.sqrt(np.mean(yaw**2))) < 0.05
+
+
+def test_table2_distortion_field() -> None:
+    # Table 2's full polynomial on a 740 x 440 image (its calibrated field), camera over the
+    # pool centre: poses whose whole robot disc is in view.
+    cam = CameraModel(CameraSettings(distortion=TABLE2_DISTORTION, image_width=740,
+                                     image_height=440, position_m=(1.75, 1.25)))
+    rng = np.random.default_rng(2)
+    renderer = TopDownRenderer(cam, settings=CLEAN)
+    poses = []
+    while len(poses) < 40:
+        p = np.array([rng.uniform(0.4, 3.1), rng.uniform(0.4, 2.1), rng.uniform(-3.1, 3.1)])
+        a = np.linspace(0, 2 * math.pi, 64)
+        rim = cam.project(np.column_stack([p[0] + 0.16 * np.cos(a), p[1] + 0.16 * np.sin(a),
+                                           np.full(64, 0.5)]))
+        if np.all(rim > 2) and np.all(rim[:, 0] < 737) and np.all(rim[:, 1] < 437):
+            poses.append(p)
+    poses = np.array(poses)
+    pos, _ = _errors(cam, renderer, poses)
+    assert np.sqrt(np.mean(pos**2)) <= 0.01 and pos.max() < 0.002
+    # undistorting only the pixel centroid is worse near the corners (measured up to 5 mm)
+    naive = []
+    for p in poses:
+        fix = fix_from_image(renderer.render(p), cam)
+        assert fix is not None and fix.detection is not None
+        q = cam.pixel_to_pool([fix.detection.center_px])[0]
+        naive.append(math.hypot(q[0] - p[0], q[1] - p[1]))
+    assert max(naive) > pos.max()
+
+
+def test_clutter_and_implausible_blobs_are_rejected() -> None:
+    cam = _pinhole()
+    img = TopDownRenderer(cam, settings=CLEAN).render([2.0, 1.0, 1.0])
+    truth = fix_from_image(img, cam)
+    assert truth is not None
+    # a long glare streak and a big round bright patch with a hole elsewhere do not fool it:
+    # the streak fails the circularity test, the patch (3.6x the marker's area) the metric one
+    cv2.rectangle(img, (100, 100), (400, 115), 250, -1)
+    cv2.circle(img, (200, 600), 40, 250, -1)
+    cv2.circle(img, (205, 600), 10, 30, -1)
+    assert detect(img) is not None and detect(img).candidates == 2
+    fix = fix_from_image(img, cam)
+    assert fix is not None
+    assert (fix.x, fix.y, fix.yaw) == (truth.x, truth.y, truth.yaw)
+    # a blank pool: nothing
+    assert fix_from_image(TopDownRenderer(cam, settings=CLEAN).render([-5.0, -5.0, 0.0]),
+                          cam) is None
+    # a round blob of the wrong size on the marker plane (pixel limits widened to let it in)
+    big = _marker_image((500.0, 400.0), 40.0, (515.0, 400.0), 8.0)
+    assert detect(big) is not None
+    assert fix_from_image(big, cam) is None
+    # a marker cut by the image border
+    assert fix_from_image(_marker_image((10.0, 300.0), 21.0, None, 0.0), cam) is None
+
+
+def test_marker_without_hole_gives_position_only() -> None:
+    img = _marker_image((500.0, 300.0), 21.0, None, 0.0)
+    fix = fix_from_image(img, _pinhole())
+    assert fix is not None and fix.yaw is None
+    assert fix.covariance[2, 2] == UNKNOWN_VARIANCE
+
+
+def test_bad_images_are_refused() -> None:
+    cam = CameraModel()
+    with pytest.raises(ValueError, match="uint8"):
+        detect(np.zeros((768, 1024), np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        detect(np.zeros((768, 1024, 4), np.uint8))
+    with pytest.raises(ValueError, match="expects 1024x768"):
+        fix_from_image(np.zeros((480, 640), np.uint8), cam)
+    bgr = cv2.cvtColor(TopDownRenderer(cam, settings=CLEAN).render([1.0, 1.0, 0.0]),
+                       cv2.COLOR_GRAY2BGR)
+    fix = fix_from_image(bgr, cam)
+    assert fix is not None and fix.x == pytest.approx(1.0, abs=0.002)
+
+
+def test_settings_validation() -> None:
+    with pytest.raises(ConfigError, match="marker.radius_m"):
+        MarkerGeometry(radius_m=0.05, hole_offset_m=0.04, hole_radius_m=0.02)
+    with pytest.raises(ConfigError, match="detection.threshold"):
+        DetectionSettings.from_flat({"detection.threshold": 300})
+    with pytest.raises(ConfigError, match="detection.min_area_px"):
+        DetectionSettings(min_area_px=5000.0, max_area_px=100.0)
+    with pytest.raises(ConfigError, match="render.noise_std"):
+        RenderSettings.from_flat({"render.noise_std": -1.0})
+
+
+def test_renderer_is_seeded_and_adds_the_configured_noise() -> None:
+    cam = CameraModel()
+    pose = [1.5, 1.2, 0.3]
+    s = RenderSettings(noise_std=6.0, blur_sigma_px=0.6)
+    a = TopDownRenderer(cam, settings=s, seed=11)
+    b = TopDownRenderer(cam, settings=s, seed=11)
+    fa, fb = a.render(pose), b.render(pose)
+    assert fa.dtype == np.uint8 and fa.shape == (768, 1024)
+    np.testing.assert_array_equal(fa, fb)
+    assert not np.array_equal(a.render(pose), fa)  # the next frame gets other noise
+    clean = a.render(pose, noise=False)
+    diff = fa.astype(float) - clean
+    assert np.std(diff) == pytest.approx(6.0, rel=0.05)
+
+
+def test_render_and_detect_are_fast() -> None:
+    cam = CameraModel()
+    r = TopDownRenderer(cam, seed=0)
+    poses = _pool_grid(5, 4)
+    r.render(poses[0])
+    t0 = time.perf_counter()
+    frames = [r.render(p) for p in poses]
+    t_render = (time.perf_counter() - t0) / len(poses)
+    t0 = time.perf_counter()
+    for f in frames:
+        fix_from_image(f, cam)
+    t_fix = (time.perf_counter() - t0) / len(poses)
+    # targets: a few ms each (measured about 1 ms render, 1 ms fix); loose for shared machines
+    assert t_render < 0.02 and t_fix < 0.02
