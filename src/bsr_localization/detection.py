@@ -16,17 +16,21 @@ Pipeline (:func:`detect`, pixel space, no camera needed):
 4. of the rest, prefer blobs with a hole, then the roundest (:func:`detect_all` lists them
    all, :func:`detect` returns the first).
 
-:func:`fix_from_image` then maps every point of the chosen outer contour through the camera
-model (undistortion + ray/plane intersection) into ``pool`` and takes the area centroid of the
-resulting polygon. Because the marker plane is parallel to the image plane, a pinhole camera
-images the disc as a circle whose centre is the image of the disc's centre; only the lens
-distortion bends it, and computing the centroid *after* undistortion removes that effect
-entirely. Measured on noise-free renders: with the default (nearly distortion-free) camera
-both ways agree to 0.02 mm; with Table 2's full polynomial on a 740 x 440 image the naive
-alternative (undistorting the pixel centroid) is off by up to 5 mm near the image corners, the
-polygon centroid by at most 0.6 mm -- small next to 1 cm, but free to avoid. The metric area is
-checked against the marker's (``area_ratio_*``; the first candidate that passes is the
-marker), the hole's centroid relative to the disc's gives the yaw.
+:func:`fix_from_image` then takes the candidates in that order and maps every point of a
+candidate's outer contour through the camera model (undistortion + ray/plane intersection) into
+``pool``; the area centroid of the resulting polygon is the position, and the first candidate
+whose area on the marker plane matches the marker's (``area_ratio_*``) is the marker. The
+hole's centroid, mapped the same way, relative to the disc's gives the yaw.
+
+Because the marker plane is parallel to the image plane, a pinhole camera images the disc as a
+circle whose centre is the image of the disc's centre; only the lens distortion bends it, and
+taking the centroid *after* undistortion removes that effect. Measured on noise-free renders:
+with the default (nearly distortion-free) camera the naive alternative (undistorting the pixel
+centroid) agrees to 0.02 mm; with Table 2's full polynomial on a 740 x 440 image it is off by up
+to 5 mm near the image corners -- half the 1 cm budget -- where the polygon centroid stays
+within 0.6 mm. Over the whole pool at the default settings the fix error is about 0.25 mm RMS
+(0.6 mm max) noise-free and 0.3 mm RMS with 10 grey levels of noise and 1 px blur: a binary
+contour's centroid is good to about 0.1 px, and 1 px is 3.8 mm on the marker plane.
 
 The covariance of the fix is ``diag(position_std_m^2, position_std_m^2, yaw_std_rad^2)``
 (``yaw`` variance :data:`UNKNOWN_VARIANCE` when no hole was found).
