@@ -47,7 +47,7 @@ vector is :data:`TABLE2_DISTORTION` and works wherever the image stays inside th
 over the whole configured image, so an unusable calibration is refused at start-up.
 
 Default image 1024 x 768 (mono8) with the optical axis over (X_c, Y_c) = (1.21, 1.87) m: at the
-default marker plane the pool's x = 0 edge lands near u = 52, its x = 3.5 m edge near u = 968,
+default marker plane the pool's x = 0 edge lands near u = 50, its x = 3.5 m edge near u = 968,
 y = 2.5 m near v = 55 and y = 0 near v = 712, i.e. the pool is centred in the frame with about
 50 px to spare on every side. The whole pool stays in view for marker planes from the floor up
 to about 0.67 m above it (:meth:`CameraModel.pool_in_view`). One pixel is about 3.8 mm at 2.1 m.
