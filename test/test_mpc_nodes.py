@@ -157,6 +157,18 @@ def _diag_says(box: list[DiagnosticArray], word: str) -> bool:
                for arr in box for st in arr.status)
 
 
+def _step_diag(box: list[DiagnosticArray], stamp_ns: int):
+    """A getter of the controller's per-step diagnostic values for the odometry ``stamp_ns``."""
+    def get() -> dict[str, str] | None:
+        for arr in box:
+            for st in arr.status:
+                vals = {kv.key: kv.value for kv in st.values}
+                if st.name.endswith("controller") and vals.get("stamp_ns") == str(stamp_ns):
+                    return vals
+        return None
+    return get
+
+
 def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain) -> None:
     model = ModelParams()
     stale_s = 0.25
@@ -205,6 +217,11 @@ def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain)
         assert np.all(np.abs(dtau) <= np.array(model.dtau_max) + 1e-9), taus
         assert taus[-1, 0] > 0.0  # at rest behind a reference moving at 0.2 m/s: push forward
         client.wait_for(lambda: preds, timeout=5, what="a predicted path")
+        step = _step_diag(diags, stamps[-1])
+        client.wait_for(lambda: step(), timeout=5, what="the step's diagnostics")
+        vals = step()
+        assert vals["solver_status"] == "solved" and vals["applied"] == "solution"
+        assert float(vals["compute_ms"]) > 0.0 and int(vals["iterations"]) > 0
         assert len(preds[-1].poses) == 25 and preds[-1].header.frame_id == "pool"
 
         # an odometry not newer than the last answered one is ignored

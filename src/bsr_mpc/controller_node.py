@@ -11,9 +11,18 @@ Publishes
     [N*m], ``header.stamp`` copied from the odometry it answers, ``frame_id = "base_link"``.
     ``controller/predicted_path`` (``nav_msgs/Path``, frame ``pool``): the MPC's predicted
     states over the horizon, pose k stamped odometry stamp + k T (not for backstepping).
-    ``/diagnostics``: state, last solve time, solver status, what was applied, iterations,
-    slack, counters of fallbacks / stale / invalid / ignored odometry; every
-    ``controller.diagnostics_period_s`` on the steady clock and at once on each fault.
+    ``/diagnostics`` (status name = the node's full name, e.g. ``/bsr/controller``):
+
+    * one status per answered odometry, message = what was done ("tracking", "waiting for
+      the start ...", "invalid odometry ...", "solver status ... neutral fallback ..."),
+      values ``stamp_ns`` (the odometry stamp, integer ns), ``t_ref_s``, and when the
+      controller ran ``solver_status``, ``applied``, ``iterations``, ``slack``,
+      ``compute_ms``, ``qp_ms``, ``clipped`` (``applied = zero`` when it did not);
+    * a summary every ``controller.diagnostics_period_s`` (steady clock) and at once when the
+      odometry goes stale: counters (answered, ignored_old_stamp, invalid_odometry,
+      stale_events, fallback_plan, fallback_neutral, before_start, no_reference,
+      bad_reference), odometry age, last solver values, ``max_compute_ms``, ``last_fault``;
+      level WARN while stale.
 
 Per odometry (in arrival order):
 
@@ -152,7 +161,7 @@ class ControllerNode(Node):
                        "stale_events": 0, "fallback_plan": 0, "fallback_neutral": 0,
                        "before_start": 0, "no_reference": 0, "bad_reference": 0}
         self._max_compute_s = 0.0
-        self._last_reason = ""
+        self._last_fault = ""
 
         self._pub_wrench = self.create_publisher(WrenchStamped, "cmd/wrench", command_qos())
         self._pub_pred = self.create_publisher(Path, "controller/predicted_path", sensor_qos(1))
@@ -175,19 +184,15 @@ class ControllerNode(Node):
             start_ns, ref = reference_from_msg(msg)
         except ValueError as exc:
             self.counts["bad_reference"] += 1
-            self._last_reason = f"rejected reference: {exc}"
-            self.get_logger().error(self._last_reason)
-            self._publish_diagnostics(level="ERROR", message=self._last_reason)
+            self._last_fault = f"rejected reference: {exc}"
+            self.get_logger().error(self._last_fault)
             return
         self.reference, self.ref_start_ns = ref, start_ns
-        self._reset_controller()
+        self.ctrl.reset()
+        self._zeroed = True
         self.get_logger().info(
             f"reference: {len(ref.times)} points, {ref.duration:.2f} s, start at "
             f"{start_ns / _NS:.3f} s")
-
-    def _reset_controller(self) -> None:
-        self.ctrl.reset()
-        self._zeroed = True
 
     def _on_odom(self, msg: Any) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
@@ -200,6 +205,30 @@ class ControllerNode(Node):
             self._stale = False
             self.get_logger().info("odometry resumed")
         self.counts["answered"] += 1
+        tau, info, level, message = self._decide(stamp_ns, msg)
+        if tau is None:
+            self._zero_command()
+            tau = np.zeros(2)
+        else:
+            self._zeroed = False
+        self._publish_wrench(msg.header.stamp, float(tau[0]), float(tau[1]))
+        self.state = message
+        if level != "OK":
+            self._last_fault = message
+            self.get_logger().warning(message, throttle_duration_sec=1.0)
+        if info is not None:
+            self.last_info = info
+            self._max_compute_s = max(self._max_compute_s, info.compute_s)
+            pred = np.asarray(info.predicted)
+            if pred.ndim == 2 and pred.shape[0] > 0:
+                T_ns = round(self.model.T * _NS)
+                stamps = [ns_to_stamp(stamp_ns + (k + 1) * T_ns) for k in range(pred.shape[0])]
+                self._pub_pred.publish(make_path(msg.header.stamp, pred[:, :3],
+                                                 frame_id="pool", stamps=stamps))
+        self._publish_step_diagnostics(stamp_ns, info, level, message)
+
+    def _decide(self, stamp_ns: int, msg: Any) -> tuple[Any, Any, str, str]:
+        """``(tau or None for zero, step info or None, level, message)`` for one odometry."""
         try:
             x = odometry_to_state(msg)
         except ValueError as exc:
@@ -208,46 +237,25 @@ class ControllerNode(Node):
             why = f"non-finite state {x.tolist()}"
         if x is None or not np.all(np.isfinite(x)):
             self.counts["invalid_odometry"] += 1
-            self._answer_zero(msg.header.stamp, "invalid odometry", f"invalid odometry: {why}",
-                              level="WARN")
-            return
+            return None, None, "WARN", f"invalid odometry, zero wrench: {why}"
         if self.reference is None:
             self.counts["no_reference"] += 1
-            self._answer_zero(msg.header.stamp, "waiting for reference")
-            return
+            return None, None, "OK", "waiting for the reference, zero wrench"
         t = (stamp_ns - self.ref_start_ns) / _NS
         if t < 0.0:
             self.counts["before_start"] += 1
-            self._answer_zero(msg.header.stamp, f"waiting for the start (in {-t:.2f} s)")
-            return
+            return None, None, "OK", f"waiting for the start in {-t:.3f} s, zero wrench"
         tau, info = self.ctrl.step(t, x, self.reference)
-        self.last_info = info
-        self._max_compute_s = max(self._max_compute_s, info.compute_s)
         if info.applied in ("fallback_plan", "fallback_neutral"):
             self.counts[info.applied] += 1
-            reason = (f"solver status '{info.status}' at t = {t:.2f} s: applying "
-                      f"{info.applied.replace('_', ' ')}")
-            self._last_reason = reason
-            self.get_logger().warning(reason, throttle_duration_sec=1.0)
             if info.applied == "fallback_neutral":
-                self._answer_zero(msg.header.stamp, "fallback neutral", reason, level="WARN")
-                return
-            self.state = "fallback plan"
-            self._publish_diagnostics(level="WARN", message=reason)
-        else:
-            self.state = "tracking"
+                return None, info, "WARN", (f"solver status '{info.status}' at t = {t:.2f} s: "
+                                            f"neutral fallback, zero wrench")
+            return tau, info, "WARN", (f"solver status '{info.status}' at t = {t:.2f} s: "
+                                       f"applying the shifted previous plan")
         if not np.all(np.isfinite(tau)):  # the core promises finite output; never pass NaN on
-            self._answer_zero(msg.header.stamp, "invalid output",
-                              f"controller returned {tau.tolist()}", level="ERROR")
-            return
-        self._zeroed = False
-        self._publish_wrench(msg.header.stamp, float(tau[0]), float(tau[1]))
-        pred = np.asarray(info.predicted)
-        if pred.ndim == 2 and pred.shape[0] > 0:
-            T_ns = round(self.model.T * _NS)
-            stamps = [ns_to_stamp(stamp_ns + (k + 1) * T_ns) for k in range(pred.shape[0])]
-            self._pub_pred.publish(make_path(msg.header.stamp, pred[:, :3], frame_id="pool",
-                                             stamps=stamps))
+            return None, info, "ERROR", f"controller returned {tau.tolist()}, zero wrench"
+        return tau, info, "OK", "tracking"
 
     # ------------------------------------------------------------------ outputs
     def _publish_wrench(self, stamp: Any, fu: float, fr: float) -> None:
@@ -258,17 +266,11 @@ class ControllerNode(Node):
         w.wrench.torque.z = fr
         self._pub_wrench.publish(w)
 
-    def _answer_zero(self, stamp: Any, state: str, reason: str = "",
-                     level: str | None = None) -> None:
-        """Zero wrench; reset the controller once when it was commanding something else."""
+    def _zero_command(self) -> None:
+        """A zero wrench replaces the controller's output: restart it from zero input."""
         if not self._zeroed:
             self.ctrl.reset()
             self._zeroed = True
-        self.state = state
-        self._publish_wrench(stamp, 0.0, 0.0)
-        if level is not None:
-            self._last_reason = reason or state
-            self._publish_diagnostics(level=level, message=self._last_reason)
 
     def _on_watchdog(self) -> None:
         if self._last_rx is None or self._stale:
@@ -280,36 +282,53 @@ class ControllerNode(Node):
             reason = (f"stale odometry: last received {age:.2f} s ago (limit "
                       f"{self.settings.stale_odom_s} s), zero wrench")
             self.get_logger().warning(reason)
-            self._answer_zero(self.get_clock().now().to_msg(), "stale odometry", reason,
-                              level="WARN")
+            self._zero_command()
+            self._publish_wrench(self.get_clock().now().to_msg(), 0.0, 0.0)
+            self.state = self._last_fault = reason
+            self._publish_diagnostics()
 
-    def _publish_diagnostics(self, level: str | None = None, message: str | None = None) -> None:
-        if level is None:
-            level = "WARN" if self._stale else "OK"
-            message = self.state if not self._stale else self._last_reason
-        info = self.last_info
-        values: dict[str, Any] = {
-            "controller": self.settings.type,
-            "state": "stale odometry" if self._stale else self.state,
-            "reference": "none" if self.reference is None
-            else f"{self.reference.duration:.2f} s from {self.ref_start_ns / _NS:.3f} s",
-        }
-        if self._last_stamp_ns is not None and self.reference is not None:
-            values["t_ref_s"] = (self._last_stamp_ns - self.ref_start_ns) / _NS
-        if self._last_rx is not None:
-            values["odom_age_s"] = time.monotonic() - self._last_rx
+    def _publish_step_diagnostics(self, stamp_ns: int, info: Any, level: str,
+                                  message: str) -> None:
+        """One status per answered odometry: what was done for the odometry ``stamp_ns``."""
+        values: dict[str, Any] = {"stamp_ns": stamp_ns, "controller": self.settings.type}
+        if self.reference is not None:
+            values["t_ref_s"] = (stamp_ns - self.ref_start_ns) / _NS
         if info is not None:
             values.update({
                 "solver_status": info.status, "applied": info.applied,
                 "iterations": info.iterations, "slack": info.slack,
-                "solve_ms": info.compute_s * 1e3, "qp_ms": info.qp_s * 1e3,
-                "max_solve_ms": self._max_compute_s * 1e3, "clipped": info.clipped,
+                "compute_ms": info.compute_s * 1e3, "qp_ms": info.qp_s * 1e3,
+                "clipped": info.clipped,
+            })
+        else:
+            values["applied"] = "zero"
+        status = make_diagnostic_status(self.get_fully_qualified_name(), level, message, values,
+                                        hardware_id="bsr_mpc")
+        self._pub_diag.publish(make_diagnostic_array(self.get_clock().now(), [status]))
+
+    def _publish_diagnostics(self) -> None:
+        """Periodic summary (and at once on a stale odometry)."""
+        level = "WARN" if self._stale else "OK"
+        values: dict[str, Any] = {
+            "controller": self.settings.type,
+            "reference": "none" if self.reference is None
+            else f"{self.reference.duration:.3f} s from {self.ref_start_ns / _NS:.3f} s",
+        }
+        if self._last_rx is not None:
+            values["odom_age_s"] = time.monotonic() - self._last_rx
+        info = self.last_info
+        if info is not None:
+            values.update({
+                "last_solver_status": info.status, "last_applied": info.applied,
+                "last_iterations": info.iterations, "last_slack": info.slack,
+                "last_compute_ms": info.compute_s * 1e3,
+                "max_compute_ms": self._max_compute_s * 1e3,
             })
         values.update(self.counts)
-        if self._last_reason:
-            values["last_fault"] = self._last_reason
-        status = make_diagnostic_status(self.get_fully_qualified_name(), level,
-                                        message or self.state, values, hardware_id="bsr_mpc")
+        if self._last_fault:
+            values["last_fault"] = self._last_fault
+        status = make_diagnostic_status(self.get_fully_qualified_name(), level, self.state,
+                                        values, hardware_id="bsr_mpc")
         self._pub_diag.publish(make_diagnostic_array(self.get_clock().now(), [status]))
 
 
