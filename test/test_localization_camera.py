@@ -94,7 +94,11 @@ def test_undistortion_needs_more_than_opencv_default_iterations() -> None:
     s = CameraSettings(distortion=TABLE2_DISTORTION, image_width=740, image_height=440)
     cam = CameraModel(s)
     corner = np.array([[0.0, 0.0]])
-    default = cv2.undistortPoints(corner.reshape(1, 1, 2), cam._K_cv, cam.dist).reshape(2)
+    k_no_skew = np.array([[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]])
+    # skew moves the corner by 0.238 * 0.4 px; undo it before calling OpenCV (which ignores it)
+    shifted = corner - [[SKEW * (-CY / FY), 0.0]]
+    default = cv2.undistortPoints(shifted.reshape(1, 1, 2), k_no_skew,
+                                  np.array(TABLE2_DISTORTION)).reshape(2)
     good = cam.undistort_normalized(corner)[0]
     assert np.linalg.norm(default - good) > 1e-3
     np.testing.assert_allclose(cam.distort_normalized(good[None]),
