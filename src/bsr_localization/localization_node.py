@@ -1,0 +1,397 @@
+"""The localization node (``localization``): camera fixes + IMU -> EKF -> ``odom``.
+
+Subscribes
+    ``camera/image_raw`` (``sensor_msgs/Image``: mono8, bgr8 or rgb8), ``camera/camera_info``
+    (``sensor_msgs/CameraInfo``, ``plumb_bob``: intrinsics and image size, the placement comes
+    from the ``camera.*`` parameters), ``imu/data`` (``sensor_msgs/Imu``: yaw from
+    ``orientation`` -- any full quaternion, e.g. a 3DM-GX5 driver's, its Z-Y-X yaw is used --
+    and ``angular_velocity.z``), ``thrusters/wrench_applied`` (only with
+    ``localization.process_model = dynamic``).
+Publishes
+    ``localization/camera_fix`` (``geometry_msgs/PoseWithCovarianceStamped`` in ``pool``: the raw
+    fix of one frame, stamp = image stamp; unmeasured axes carry variance
+    :data:`~bsr_localization.detection.UNKNOWN_VARIANCE`), ``odom`` (``nav_msgs/Odometry``: pose
+    in ``pool``, twist ``(u, r)`` in ``base_link``, planar covariances of the filter, stamp =
+    image stamp) and ``/diagnostics``.
+
+Per image (stamp ``t``)
+    1. an image stamped before the last processed one is dropped (no output); one stamped
+       exactly like it (a republished frame) gets the same ``odom`` again;
+    2. the IMU readings stamped up to ``t`` are fused in time order (readings stamped later
+       wait for the next image). If IMU readings are arriving (one within the last 0.5 s) but
+       none is stamped ``>= t`` yet, the image waits up to ``localization.imu_wait_s`` of wall
+       time for it, so a lockstep run fuses the same readings whatever the delivery order;
+    3. :func:`~bsr_localization.detection.fix_from_image` -> ``camera_fix`` -> gated EKF
+       update (:class:`~bsr_localization.kalman.PoseEKF`); a missed detection (or an
+       unreadable image) only predicts;
+    4. exactly one ``odom`` for ``t``, as soon as the filter is initialized (the first fix).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped, WrenchStamped
+from nav_msgs.msg import Odometry
+from numpy.typing import NDArray
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, Imu
+
+from bsr_model.config import ConfigError, Param, validate
+from bsr_model.params import MODEL_PARAMS, ModelParams
+from bsr_ros.convert import (
+    make_diagnostic_array,
+    make_diagnostic_status,
+    make_odometry,
+    quaternion_msg,
+    quaternion_to_yaw,
+    stamp_to_ns,
+    wrap_angle,
+)
+from bsr_ros.node_main import run
+from bsr_ros.params import declare_and_validate
+from bsr_ros.qos import command_qos, diagnostics_qos, sensor_qos
+
+from .camera import CAMERA_PARAMS, CameraModel, CameraSettings
+from .detection import (
+    DETECTION_PARAMS,
+    MARKER_PARAMS,
+    UNKNOWN_VARIANCE,
+    CameraFix,
+    DetectionSettings,
+    MarkerGeometry,
+    fix_from_image,
+)
+from .kalman import LOCALIZATION_PARAMS, Estimate, LocalizationSettings, PoseEKF
+
+__all__ = ["LOCALIZATION_NODE_PARAMS", "NODE_NAME", "LocalizationNode",
+           "LocalizationNodeSettings", "image_to_array", "imu_reading", "main"]
+
+NODE_NAME = "localization"
+_IMU_BUFFER = 2000
+#: An image waits for its IMU reading only if a reading arrived within this wall time [s].
+_IMU_ALIVE_S = 0.5
+
+#: Declared node parameters (the filter's: :data:`bsr_localization.kalman.LOCALIZATION_PARAMS`).
+LOCALIZATION_NODE_PARAMS: tuple[Param, ...] = (
+    Param("localization.use_camera_info", True, "take intrinsics and image size from "
+          "camera/camera_info when it arrives (else only the camera.* parameters)", kind="bool"),
+    Param("localization.imu_wait_s", 0.05, "longest wall time an image waits for the IMU "
+          "reading of its stamp while IMU readings are arriving (0: never wait) [s]",
+          lo=0.0, hi=1.0),
+    Param("localization.imu_yaw_offset_rad", 0.0, "added to the IMU's yaw to give the heading "
+          "in pool (0 when the IMU's reference is pool +x, as in the sim) [rad]",
+          lo=-2.0 * math.pi, hi=2.0 * math.pi),
+    Param("localization.diagnostics_period_s", 1.0, "period of the /diagnostics status [s]",
+          lo=0.05, hi=60.0),
+)
+_NODE_NAMES = {p.name for p in LOCALIZATION_NODE_PARAMS}
+_FILTER_NAMES = {p.name for p in LOCALIZATION_PARAMS}
+
+
+@dataclass(frozen=True)
+class LocalizationNodeSettings:
+    """Frozen node settings (meanings: :data:`LOCALIZATION_NODE_PARAMS`)."""
+
+    use_camera_info: bool = True
+    imu_wait_s: float = 0.05
+    imu_yaw_offset_rad: float = 0.0
+    diagnostics_period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        validate(LOCALIZATION_NODE_PARAMS, {f"localization.{k}": getattr(self, k) for k in (
+            "use_camera_info", "imu_wait_s", "imu_yaw_offset_rad", "diagnostics_period_s")},
+            where="LocalizationNodeSettings")
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], where: str = "") -> LocalizationNodeSettings:
+        """Build from dotted names; only this node's ``localization.*`` keys are read."""
+        c = validate(LOCALIZATION_NODE_PARAMS,
+                     {k: v for k, v in values.items() if k in _NODE_NAMES}, where=where)
+        return cls(**{k.split(".", 1)[1]: v for k, v in c.items()})
+
+
+def image_to_array(msg: Any) -> NDArray[np.uint8]:
+    """A ``sensor_msgs/Image`` as mono8 ``(H, W)`` or bgr8 ``(H, W, 3)`` uint8 array.
+
+    Raises
+    ------
+    ValueError
+        Unsupported encoding, or a data length that does not match ``height * step``.
+    """
+    enc = str(msg.encoding).lower()
+    channels = {"mono8": 1, "8uc1": 1, "bgr8": 3, "rgb8": 3, "8uc3": 3}.get(enc)
+    if channels is None:
+        raise ValueError(f"unsupported image encoding '{msg.encoding}' (mono8, bgr8, rgb8)")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if step < w * channels:
+        raise ValueError(f"image step {step} is below width {w} x {channels} channel(s)")
+    try:  # bytes, array.array('B') (rclpy's uint8[]), memoryview: no copy
+        buf = np.frombuffer(msg.data, dtype=np.uint8)
+    except TypeError:  # a plain list
+        buf = np.asarray(msg.data, dtype=np.uint8)
+    if buf.size != h * step:
+        raise ValueError(f"image data has {buf.size} bytes, expected height {h} x step {step}")
+    rows = buf.reshape(h, step)[:, : w * channels]
+    if channels == 1:
+        return rows
+    img = rows.reshape(h, w, 3)
+    return img[:, :, ::-1] if enc == "rgb8" else img
+
+
+def imu_reading(msg: Any, yaw_offset_rad: float = 0.0) -> tuple[float | None, float | None]:
+    """``(yaw [rad] in pool, yaw rate [rad/s])`` of a ``sensor_msgs/Imu``; either is ``None``
+    when the message marks it as absent (covariance[0] = -1), invalid or non-finite.
+
+    The yaw is the Z-Y-X Euler yaw of the full orientation quaternion plus ``yaw_offset_rad``.
+    """
+    yaw: float | None = None
+    if float(msg.orientation_covariance[0]) != -1.0:
+        try:
+            yaw = wrap_angle(quaternion_to_yaw(msg.orientation) + yaw_offset_rad)
+        except ValueError:
+            yaw = None
+    rate: float | None = None
+    if float(msg.angular_velocity_covariance[0]) != -1.0:
+        rate = float(msg.angular_velocity.z)
+        if not math.isfinite(rate):
+            rate = None
+    return yaw, rate
+
+
+def _cov6(diag3: NDArray) -> list[float]:
+    """6x6 row-major pose covariance: ``diag3`` (3x3 over x, y, yaw) on axes (0, 1, 5), the
+    unmeasured z, roll, pitch at :data:`UNKNOWN_VARIANCE`."""
+    out = np.diag([0.0, 0.0, UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, 0.0])
+    idx = np.array([0, 1, 5])
+    out[np.ix_(idx, idx)] = diag3
+    return [float(v) for v in out.ravel()]
+
+
+class LocalizationNode(Node):
+    """The ``localization`` node (see the module docstring)."""
+
+    NODE_NAME = NODE_NAME
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        specs = (LOCALIZATION_NODE_PARAMS + LOCALIZATION_PARAMS + CAMERA_PARAMS
+                 + DETECTION_PARAMS + MARKER_PARAMS + MODEL_PARAMS)
+        values = declare_and_validate(self, specs)
+        self.settings = s = LocalizationNodeSettings.from_flat(values)
+        self.filter_settings = LocalizationSettings.from_flat(
+            {k: v for k, v in values.items() if k in _FILTER_NAMES})
+        self.base_camera = CameraSettings.from_flat(values)
+        self.camera = CameraModel(self.base_camera)
+        self.detection = DetectionSettings.from_flat(values)
+        self.marker = MarkerGeometry.from_flat(values)
+        self.ekf = PoseEKF(self.filter_settings, ModelParams.from_flat(values))
+
+        self._pub_fix = self.create_publisher(PoseWithCovarianceStamped,
+                                              "localization/camera_fix", sensor_qos())
+        self._pub_odom = self.create_publisher(Odometry, "odom", sensor_qos())
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
+                                               diagnostics_qos())
+        # IMU first: when both are ready in one wait, the reading is taken before the image
+        self.create_subscription(Imu, "imu/data", self._on_imu, sensor_qos(50))
+        self.create_subscription(CameraInfo, "camera/camera_info", self._on_camera_info,
+                                 sensor_qos())
+        self.create_subscription(Image, "camera/image_raw", self._on_image, sensor_qos(2))
+        if self.filter_settings.process_model == "dynamic":
+            self.create_subscription(WrenchStamped, "thrusters/wrench_applied",
+                                     self._on_wrench, command_qos())
+
+        self._t0_ns: int | None = None      # filter time origin (first stamp seen)
+        self._imu: list[tuple[int, float | None, float | None]] = []
+        self._imu_latest_ns: int | None = None
+        self._imu_wall = -math.inf  # time.monotonic() of the last IMU reading
+        self._last_image_ns: int | None = None
+        self._last_odom: Odometry | None = None
+        self._pending: tuple[Image, float] | None = None  # image waiting for its IMU
+        self._info_key: tuple | None = None
+        self.counts: dict[str, int] = dict.fromkeys(
+            ("images", "fixes", "missed", "bad_images", "old_frames", "repeated_frames",
+             "odom", "imu", "imu_bad", "camera_info_rejected", "imu_waits_expired"), 0)
+        self._last_problem = ""
+
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._wait_timer = None
+        if s.imu_wait_s > 0:
+            self._wait_timer = self.create_timer(s.imu_wait_s, self._on_wait_expired,
+                                                 clock=steady, autostart=False)
+        self.create_timer(s.diagnostics_period_s, self._publish_diagnostics, clock=steady)
+        self.get_logger().info(
+            f"process model '{self.filter_settings.process_model}', camera "
+            f"{self.camera.width}x{self.camera.height}, marker plane "
+            f"{self.base_camera.marker_height_m} m, camera_info "
+            f"{'used' if s.use_camera_info else 'ignored'}")
+
+    # ------------------------------------------------------------------ time
+    def _t(self, ns: int) -> float:
+        """Filter time [s] of a stamp [ns] (relative to the first stamp, for precision)."""
+        if self._t0_ns is None:
+            self._t0_ns = ns
+        return (ns - self._t0_ns) * 1e-9
+
+    # ------------------------------------------------------------------ inputs
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        if not self.settings.use_camera_info:
+            return
+        key = (tuple(msg.k), tuple(msg.d), msg.width, msg.height, msg.distortion_model)
+        if key == self._info_key:
+            return
+        self._info_key = key
+        try:
+            cam = CameraSettings.from_camera_info(msg, base=self.base_camera)
+        except (ConfigError, ValueError) as exc:
+            self.counts["camera_info_rejected"] += 1
+            self._last_problem = f"camera_info rejected: {exc}"
+            self.get_logger().error(self._last_problem, throttle_duration_sec=5.0)
+            return
+        if cam != self.camera.settings:
+            self.camera = CameraModel(cam)
+            self.get_logger().info(f"camera intrinsics from camera_info: fx {cam.fx}, fy "
+                                   f"{cam.fy}, cx {cam.cx}, cy {cam.cy}, "
+                                   f"{cam.image_width}x{cam.image_height}")
+
+    def _on_imu(self, msg: Imu) -> None:
+        yaw, rate = imu_reading(msg, self.settings.imu_yaw_offset_rad)
+        if yaw is None and rate is None:
+            self.counts["imu_bad"] += 1
+            return
+        ns = stamp_to_ns(msg.header.stamp)
+        self.counts["imu"] += 1
+        self._imu.append((ns, yaw, rate))
+        if len(self._imu) > _IMU_BUFFER:
+            del self._imu[: len(self._imu) - _IMU_BUFFER]
+        self._imu_wall = time.monotonic()
+        self._imu_latest_ns = ns if self._imu_latest_ns is None else max(self._imu_latest_ns, ns)
+        if self._pending is not None and ns >= stamp_to_ns(self._pending[0].header.stamp):
+            self._process_pending()
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        tau = (float(msg.wrench.force.x), float(msg.wrench.torque.z))
+        if all(math.isfinite(v) for v in tau):
+            self.ekf.set_input(self._t(stamp_to_ns(msg.header.stamp)), tau)
+
+    def _on_image(self, msg: Image) -> None:
+        ns = stamp_to_ns(msg.header.stamp)
+        if self._pending is not None:  # a newer frame: do not hold the older one any longer
+            self._process_pending()
+        if (self._wait_timer is not None and self._imu_latest_ns is not None
+                and self._imu_latest_ns < ns
+                and time.monotonic() - self._imu_wall < _IMU_ALIVE_S):
+            self._pending = (msg, time.monotonic())
+            self._wait_timer.reset()
+            return
+        self._process(msg)
+
+    def _on_wait_expired(self) -> None:
+        if self._pending is not None:
+            self.counts["imu_waits_expired"] += 1
+            self._process_pending()
+        elif self._wait_timer is not None:
+            self._wait_timer.cancel()
+
+    def _process_pending(self) -> None:
+        if self._wait_timer is not None:
+            self._wait_timer.cancel()
+        msg, _ = self._pending  # type: ignore[misc]
+        self._pending = None
+        self._process(msg)
+
+    # ------------------------------------------------------------------ per image
+    def _process(self, msg: Image) -> None:
+        ns = stamp_to_ns(msg.header.stamp)
+        self.counts["images"] += 1
+        if self._last_image_ns is not None and ns < self._last_image_ns:
+            self.counts["old_frames"] += 1
+            return
+        if self._last_image_ns is not None and ns == self._last_image_ns:
+            self.counts["repeated_frames"] += 1
+            if self._last_odom is not None:
+                self._pub_odom.publish(self._last_odom)
+            return
+        self._last_image_ns = ns
+        t = self._t(ns)
+        self._fuse_imu_until(ns)
+        fix = self._detect(msg)
+        if fix is not None:
+            self.counts["fixes"] += 1
+            self._publish_fix(msg, fix)
+            est = self.ekf.update_camera(t, fix)
+        else:
+            self.counts["missed"] += 1
+            est = self.ekf.predict(t)
+        if est is not None:
+            self._publish_odom(msg, est)
+
+    def _fuse_imu_until(self, ns: int) -> None:
+        due = sorted((r for r in self._imu if r[0] <= ns), key=lambda r: r[0])
+        self._imu = [r for r in self._imu if r[0] > ns]
+        for r_ns, yaw, rate in due:
+            self.ekf.update_imu(self._t(r_ns), yaw=yaw, yaw_rate=rate)
+
+    def _detect(self, msg: Image) -> CameraFix | None:
+        try:
+            img = image_to_array(msg)
+            return fix_from_image(img, self.camera, self.detection, self.marker)
+        except ValueError as exc:
+            self.counts["bad_images"] += 1
+            self._last_problem = f"image rejected: {exc}"
+            self.get_logger().warning(self._last_problem, throttle_duration_sec=5.0)
+            return None
+
+    # ------------------------------------------------------------------ output
+    def _publish_fix(self, img: Image, fix: CameraFix) -> None:
+        m = PoseWithCovarianceStamped()
+        m.header.stamp = img.header.stamp
+        m.header.frame_id = "pool"
+        m.pose.pose.position.x = float(fix.x)
+        m.pose.pose.position.y = float(fix.y)
+        m.pose.pose.position.z = float(self.camera.settings.marker_height_m)
+        m.pose.pose.orientation = quaternion_msg(fix.yaw if fix.yaw is not None else 0.0)
+        m.pose.covariance = _cov6(np.asarray(fix.covariance, dtype=float))
+        self._pub_fix.publish(m)
+
+    def _publish_odom(self, img: Image, est: Estimate) -> None:
+        P = np.asarray(est.covariance)
+        odom = make_odometry(img.header.stamp, est.state,
+                             pose_covariance=P[np.ix_([0, 1, 2], [0, 1, 2])],
+                             twist_covariance=P[np.ix_([3, 4], [3, 4])])
+        self._last_odom = odom
+        self.counts["odom"] += 1
+        self._pub_odom.publish(odom)
+
+    def _status(self) -> Any:
+        c = self.counts
+        level, message = "OK", "tracking"
+        if not self.ekf.initialized:
+            level, message = "WARN", "waiting for the first marker detection"
+        elif c["images"] and c["missed"] > 0.5 * c["images"]:
+            level, message = "WARN", f"marker missed in {c['missed']} of {c['images']} images"
+        values: dict[str, Any] = dict(c)
+        values.update({f"filter_{k}": v for k, v in self.ekf.counts.items()})
+        if self._last_problem:
+            values["last_problem"] = self._last_problem
+        return make_diagnostic_status(self.get_fully_qualified_name(), level, message, values,
+                                      hardware_id="bsr_localization")
+
+    def _publish_diagnostics(self) -> None:
+        self._pub_diag.publish(make_diagnostic_array(self.get_clock().now(), [self._status()]))
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point: ``bsr-localization --ros-args --params-file FILE -r __ns:=/bsr``."""
+    run(LocalizationNode, args)
+
+
+if __name__ == "__main__":
+    main()
