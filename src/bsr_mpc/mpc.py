@@ -208,6 +208,63 @@ def _phi(lam: float, T: float) -> tuple[float, float, float, float]:
     return p0, p1, p2, (0.5 * T * T - p2) / lam
 
 
+def _propagate_loop(Ad: NDArray, V: NDArray, X0: NDArray) -> NDArray:
+    """``X_{k+1} = Ad_k X_k + V_k`` for k = 0..N-1; returns X_1..X_N, shape (N, 5, c)."""
+    out = np.empty_like(V)
+    prev = X0
+    for k in range(V.shape[0]):
+        np.matmul(Ad[k], prev, out=out[k])
+        out[k] += V[k]
+        prev = out[k]
+    return out
+
+
+_TRIL: dict[int, NDArray] = {}
+
+
+def _tril(n: int) -> NDArray:
+    """Cached lower-triangular ones (with the diagonal)."""
+    if n not in _TRIL:
+        _TRIL[n] = np.tri(n)
+    return _TRIL[n]
+
+
+def _propagate_chain(Ad: NDArray, V: NDArray, X0: NDArray) -> NDArray:
+    """The same recursion, exploiting the triangular chain structure of the BSR's ZOH matrices.
+
+    ``r`` and ``u`` are scalar first-order recursions (``Ad[4,4]``, ``Ad[3,3]`` > 0), so
+    their responses are ``exp(cumsum(log a))`` ratios; ``theta`` integrates ``r``, and ``x``,
+    ``y`` integrate ``theta``, ``u`` and ``r``, which are cumulative sums. No Python loop over
+    the horizon.
+    """
+    N = V.shape[0]
+    tril = _tril(N)
+
+    def first_order(a: NDArray, v: NDArray, x0: NDArray) -> NDArray:
+        lg = np.cumsum(np.log(a))
+        d = lg[:, None] - lg[None, :]
+        np.minimum(d, 700.0, out=d)  # the upper triangle is masked out; keep it finite
+        K = np.exp(d)
+        K *= tril
+        return K @ v + np.exp(lg)[:, None] * x0[None, :]
+
+    r_next = first_order(Ad[:, 4, 4], V[:, 4, :], X0[4])
+    u_next = first_order(Ad[:, 3, 3], V[:, 3, :], X0[3])
+    r_cur = np.vstack([X0[4][None, :], r_next[:-1]])
+    u_cur = np.vstack([X0[3][None, :], u_next[:-1]])
+    th_next = X0[2][None, :] + np.cumsum(Ad[:, 2, 4, None] * r_cur + V[:, 2, :], axis=0)
+    th_cur = np.vstack([X0[2][None, :], th_next[:-1]])
+    out = np.empty_like(V)
+    for row in (0, 1):
+        inc = (Ad[:, row, 2, None] * th_cur + Ad[:, row, 3, None] * u_cur
+               + Ad[:, row, 4, None] * r_cur + V[:, row, :])
+        out[:, row, :] = X0[row][None, :] + np.cumsum(inc, axis=0)
+    out[:, 2, :] = th_next
+    out[:, 3, :] = u_next
+    out[:, 4, :] = r_next
+    return out
+
+
 class LtvMpc:
     """Linear-time-varying MPC on the BSR model with OSQP (improved or traditional).
 
@@ -233,6 +290,12 @@ class LtvMpc:
         self._tau_max = np.array(model.tau_max)
         self._dtau_max = np.array(model.dtau_max)
         self._qdiag = np.tile(np.array(s.q), self.N)
+        self._tm_tile = np.tile(self._tau_max, self.M)
+        # which decision pairs j drive the input at step k: all j <= min(k, Nc-1) for
+        # increments, only j = min(k, Nc-1) for absolute inputs
+        kk = np.minimum(np.arange(self.N), self.M - 1)[:, None]
+        jj = np.arange(self.M)[None, :]
+        self._input_mask = ((jj <= kk) if incremental else (jj == kk)).astype(float)
         # decision variables are scaled to about [-1, 1]: z = D zhat
         self._dvec = np.tile(self._dtau_max if incremental else self._tau_max, self.M)
         self._rdiag = np.tile(np.array(s.r), self.M) * self._dvec**2
@@ -318,10 +381,16 @@ class LtvMpc:
 
     # ------------------------------------------------------------------ helpers
     def _project(self, tau: NDArray, prev: NDArray | None) -> NDArray:
-        out = np.clip(tau, -self._tau_max, self._tau_max)
-        if prev is not None and self.incremental:
-            out = np.clip(out, prev - self._dtau_max, prev + self._dtau_max)
-            out = np.clip(out, -self._tau_max, self._tau_max)
+        """Project onto the exact limits (and the increment limits around ``prev``)."""
+        out = np.empty(2)
+        for i in range(2):
+            lim = float(self._tau_max[i])
+            v = min(max(float(tau[i]), -lim), lim)
+            if prev is not None and self.incremental:
+                d = float(self._dtau_max[i])
+                v = min(max(v, float(prev[i]) - d), float(prev[i]) + d)
+                v = min(max(v, -lim), lim)
+            out[i] = v
         return out
 
     def _rollout(self, x0: NDArray, taus: NDArray) -> NDArray:
@@ -373,7 +442,7 @@ class LtvMpc:
         if x.shape != (5,) or not np.all(np.isfinite(x)) or not math.isfinite(t):
             return self._fallback("invalid_state", t_start, 0, 0.0)
         p, N, M = self.p, self.N, self.M
-        xd, taud = reference.sample(t + p.T * np.arange(0, N + 1), p)
+        xd, taud = reference.sample_grid(t, N + 1, p.T, p)
         x = x.copy()
         x[2] = xd[0, 2] + wrap_angle(x[2] - xd[0, 2])
         # nominal trajectory
@@ -390,7 +459,8 @@ class LtvMpc:
                 xbar = np.empty((N + 1, 5))
                 xbar[0] = x
                 xbar[1:N] = self._pred_prev[1:]
-                xbar[1:N, 2] = xbar[0, 2] + np.unwrap(xbar[1:N, 2] - xbar[0, 2])
+                turns = np.round((x[2] - self._pred_prev[0, 2]) / (2 * np.pi))
+                xbar[1:N, 2] += 2 * np.pi * turns
             dx0 = np.zeros(5)
         else:
             tau_nom = taud[:N]
@@ -407,26 +477,24 @@ class LtvMpc:
             AB = [discretize_euler(xi, p) for xi in lin_pts]
             Ad = np.array([a for a, _ in AB])
             Bd = np.array([b for _, b in AB])
-        # condensing: dx_k = Theta_k z + w_k, k = 1..N
+        # condensing: dx_k = Theta_k z + w_k, k = 1..N; w is carried as one more column
         nz2 = 2 * M
-        Theta = np.zeros((N, 5, nz2))
-        w = np.zeros((N, 5))
-        Th = np.zeros((5, nz2))
-        wk = dx0
-        off = self.tau_prev - tau_nom if self.incremental else -tau_nom
-        for k in range(N):
-            j = min(k, M - 1)
-            Th = Ad[k] @ Th
-            Th3 = Th.reshape(5, M, 2)
-            if self.incremental:
-                Th3[:, : j + 1, :] += Bd[k][:, None, :]
-            else:
-                Th3[:, j, :] += Bd[k]
-            wk = Ad[k] @ wk + Bd[k] @ off[k]
-            if defect is not None:
-                wk = wk + defect[k]
-            Theta[k] = Th
-            w[k] = wk
+        drive = np.einsum("kij,kj->ki", Bd, self.tau_prev - tau_nom if self.incremental
+                          else -tau_nom)
+        if defect is not None:
+            drive += defect
+        V = np.empty((N, 5, nz2 + 1))
+        V[:, :, :nz2] = (Bd[:, :, None, :] * self._input_mask[:, None, :, None]).reshape(
+            N, 5, nz2)
+        V[:, :, -1] = drive
+        X0 = np.zeros((5, nz2 + 1))
+        X0[:, -1] = dx0
+        if self.s.discretization == "zoh":
+            TW = _propagate_chain(Ad, V, X0)
+        else:
+            TW = _propagate_loop(Ad, V, X0)
+        Theta = TW[:, :, :nz2]
+        w = TW[:, :, -1]
         free = xbar[1:] + w
         err = (free - xd[1:]).reshape(-1)
         Theta *= self._dvec
@@ -446,13 +514,12 @@ class LtvMpc:
         A = self._Adense
         lo = np.empty(self._m)
         hi = np.empty(self._m)
+        lo[:nz2], hi[:nz2] = -1.0, 1.0
         if self.incremental:
-            tm = np.tile(self._tau_max, M)
-            lo[:nz2], hi[:nz2] = -1.0, 1.0
-            tp = np.tile(self.tau_prev, M)
-            lo[nz2:2 * nz2], hi[nz2:2 * nz2] = -tm - tp, tm - tp
-        else:
-            lo[:nz2], hi[:nz2] = -1.0, 1.0
+            tp = np.empty(nz2)
+            tp.reshape(M, 2)[:] = self.tau_prev
+            lo[nz2:2 * nz2] = -self._tm_tile - tp
+            hi[nz2:2 * nz2] = self._tm_tile - tp
         r0 = self._n_fixed
         cap = self.s.u_cap
         Tu = Theta[:, 3, :]
@@ -486,9 +553,9 @@ class LtvMpc:
                 solver.warm_start(x=self._z_prev)
         if self.s.polish:
             with _QuietStdout():
-                res = solver.solve()
+                res = solver.solve(raise_error=False)
         else:
-            res = solver.solve()
+            res = solver.solve(raise_error=False)
         qp_s = time.perf_counter() - t_qp
         status = res.info.status
         if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):

@@ -107,6 +107,27 @@ class Trajectory:
             return xd[0], tau[0]
         return xd, tau
 
+    def sample_grid(self, t0: float, n: int, T: float, p: ModelParams
+                    ) -> tuple[NDArray, NDArray]:
+        """Like ``sample(t0 + T * arange(n))``, from a table when ``t0`` is on the ``T`` grid.
+
+        The table covers the whole trajectory once per (T, model); controllers call this every
+        step, so it saves recomputing the same samples.
+        """
+        kf = t0 / T
+        k0 = int(round(kf))
+        if abs(kf - k0) > 1e-9 or k0 < 0:
+            return self.sample(t0 + T * np.arange(n), p)
+        key = (T, p)
+        cache = getattr(self, "_grid_cache", None)
+        need = k0 + n
+        if cache is None or cache[0] != key or cache[1].shape[0] < need:
+            size = max(need, int(np.ceil(self.duration / T)) + n + 1)
+            xd, tau = self.sample(T * np.arange(size), p)
+            cache = (key, xd, tau)
+            self._grid_cache = cache
+        return cache[1][k0:need], cache[2][k0:need]
+
     def horizon(self, t0: float, n: int, T: float, p: ModelParams) -> tuple[NDArray, NDArray]:
         """Reference over ``n`` samples ``t0 + T, ..., t0 + n T`` (shapes (n, 5), (n, 2))."""
         return self.sample(t0 + T * np.arange(1, n + 1), p)
