@@ -277,3 +277,62 @@ def test_realtime_with_sim_time_is_refused(ros_domain, tmp_path):
          "--params-file", str(cfg), "-p", "use_sim_time:=true"],
         env=ros_domain, capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "use_sim_time" in res.stderr
+
+
+def test_lockstep_camera_frames_show_the_robot_where_the_ground_truth_is(ros_domain, node_procs,
+                                                                         tmp_path):
+    cv2 = pytest.importorskip("cv2")  # noqa: F841 - the renderer and detector need OpenCV
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from bsr_localization.camera import CameraModel, CameraSettings
+    from bsr_localization.detection import fix_from_image
+
+    cfg = write_params(tmp_path, {"camera": {"enabled": True, "every_n_steps": 2},
+                                  "initial_state": [1.5, 1.0, 0.6, 0.0, 0.0],
+                                  "duration_s": 0.5, "lockstep_timeout_s": 20.0})
+    proc = node_procs.start_node("simulator", "bsr_sim.sim_node", params_files=[cfg])
+    node_procs.wait_ready("simulator", timeout=30.0)
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        pub = client.publisher("thrusters/command", JointState)
+        seen: dict[int, set[str]] = {}
+        ready = {"go": False}
+
+        def got(kind: str, msg: Any) -> None:
+            # answer like localization would: once the IMU and, on camera steps, the frame
+            # of that stamp are in, and only after every subscription is matched
+            s = stamp_to_ns(msg.header.stamp)
+            seen.setdefault(s, set()).add(kind)
+            need = {"imu", "image"} if (s // T_NS) % 2 == 0 else {"imu"}
+            if ready["go"] and seen[s] >= need:
+                pub.publish(command(s, [0.3, 0.3, 0.35, 0.35]))
+
+        client.subscribe("imu/data", Imu, callback=lambda m: got("imu", m))
+        gts = client.subscribe("sim/ground_truth", Odometry)
+        images = client.subscribe("camera/image_raw", Image, callback=lambda m: got("image", m))
+        infos = client.subscribe("camera/camera_info", CameraInfo)
+        for topic in ("imu/data", "sim/ground_truth", "camera/image_raw", "camera/camera_info"):
+            client.wait_for_publishers(topic)
+        client.wait_for_subscribers(pub)
+        ready["go"] = True
+        last = 10 * T_NS
+        client.wait_for(lambda: proc.returncode is not None
+                        and any(stamp_to_ns(m.header.stamp) == last for m in images)
+                        and any(stamp_to_ns(m.header.stamp) == last for m in infos),
+                        timeout=60.0, what="the 0.5 s run to finish with its last frame",
+                        check_procs=False)
+    assert proc.returncode == 0, proc.output()
+    got = by_stamp(gts)
+    frames = {stamp_to_ns(m.header.stamp): m for m in images}
+    assert set(frames) == {k * T_NS for k in range(0, 11, 2)}  # every 2nd step, t_0..t_10
+    assert {stamp_to_ns(m.header.stamp) for m in infos} == set(frames)
+    info = infos[0]
+    assert info.distortion_model == "plumb_bob" and (info.width, info.height) == (1024, 768)
+    camera = CameraModel(CameraSettings())
+    for stamp, msg in frames.items():
+        assert msg.encoding == "mono8" and msg.step == msg.width == 1024
+        img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width)
+        fix = fix_from_image(img, camera)
+        assert fix is not None, f"no marker found at t = {stamp * 1e-9:.2f} s"
+        truth = odometry_to_state(got[stamp])
+        assert math.hypot(fix.x - truth[0], fix.y - truth[1]) < 0.01
+        assert fix.yaw is not None and abs(wrap_angle(fix.yaw - truth[2])) < 0.1

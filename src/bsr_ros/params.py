@@ -12,7 +12,7 @@ It
    ``/<ns>/<node>`` or ``/**/<node>``, ``-p name:=value``, ``parameter_overrides=``),
 2. refuses any override that is neither a spec, nor one of ROS's own parameters
    (``use_sim_time``, ...), nor a *shared* parameter that belongs in ``/**`` for other nodes
-   (:data:`SHARED_PARAMS`: the model, limits and thruster geometry),
+   (:func:`shared_params`: the model, limits, thruster geometry, camera and marker),
 3. validates the values with :func:`bsr_model.config.validate` (type, range, choices,
    length; defaults filled; a missing required value refused),
 4. declares every spec as a read-only ROS parameter with a ``ParameterDescriptor``
@@ -31,6 +31,7 @@ write ``/**/simulator:`` (any namespace) or ``/bsr/simulator:`` instead.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -49,11 +50,28 @@ __all__ = [
     "check_params_files",
     "declare_and_validate",
     "params_files_from_args",
+    "shared_params",
 ]
 
 #: Parameters that ``/**`` carries for several nodes; a node that does not use one ignores it
 #: (a node that lists one among its specs validates it). Any other unknown key is refused.
+#: The camera's ``camera.*`` and ``marker.*`` (sim renderer and localization) are added by
+#: :func:`shared_params` when :mod:`bsr_localization` imports.
 SHARED_PARAMS: tuple[Param, ...] = MODEL_PARAMS + THRUSTER_PARAMS
+
+
+@functools.cache
+def shared_params() -> tuple[Param, ...]:
+    """:data:`SHARED_PARAMS` plus the camera and marker specs (imported on first use)."""
+    extra: tuple[Param, ...] = ()
+    try:
+        from bsr_localization.camera import CAMERA_PARAMS
+        from bsr_localization.detection import MARKER_PARAMS
+    except ImportError:  # no OpenCV: nobody can use the camera parameters anyway
+        pass
+    else:
+        extra = tuple(CAMERA_PARAMS) + tuple(MARKER_PARAMS)
+    return SHARED_PARAMS + extra
 
 #: Parameter names (and ``prefix.`` families) that rclpy itself declares or reads.
 ROS_OWN_PARAMS: tuple[str, ...] = ("use_sim_time", "start_type_description_service",
@@ -157,7 +175,7 @@ def declare_and_validate(
     specs: Sequence[Param],
     where: str = "",
     *,
-    shared: Sequence[Param] = SHARED_PARAMS,
+    shared: Sequence[Param] | None = None,
     argv: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Declare ``specs`` on ``node``, validate the overrides, refuse unknown ones.
@@ -171,9 +189,9 @@ def declare_and_validate(
     where : str
         Context prefixed to error messages (the node name is added by
         :func:`bsr_ros.node_main.run`, so leave it empty there).
-    shared : sequence of Param
+    shared : sequence of Param, optional
         Parameters tolerated without being declared, because ``/**`` gives them to every
-        node (default :data:`SHARED_PARAMS`).
+        node (default :func:`shared_params`: model, limits, thrusters, camera, marker).
     argv : sequence of str, optional
         Command line whose ``--params-file`` arguments are checked with
         :func:`check_params_files` (default ``sys.argv``).
@@ -198,7 +216,7 @@ def declare_and_validate(
 
     overrides = _overrides(node)
     mine = set(names)
-    tolerated = {p.name for p in shared}
+    tolerated = {p.name for p in (shared_params() if shared is None else shared)}
     unknown = sorted(k for k in overrides
                      if k not in mine and k not in tolerated and not _is_ros_own(k))
     if unknown:

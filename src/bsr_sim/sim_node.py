@@ -42,7 +42,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import Imu, JointState
+from sensor_msgs.msg import CameraInfo, Image, Imu, JointState
 
 from bsr_model.config import ConfigError, Param
 from bsr_model.dynamics import ModelDivergence
@@ -94,41 +94,66 @@ def parse_thruster_command(msg: Any, names: tuple[str, ...]) -> np.ndarray:
 
 
 class CameraSeam:
-    """Synthetic overhead camera: renders the robot's pose and publishes
-    ``camera/image_raw`` (mono8) and ``camera/camera_info``.
+    """Synthetic overhead camera: renders the robot's pose with
+    :class:`bsr_sim.camera_render.TopDownRenderer` through the camera model of
+    :mod:`bsr_localization.camera` and publishes ``camera/image_raw`` (mono8, frame
+    ``camera``) and ``camera/camera_info`` (``plumb_bob``) with the measurement stamp.
 
-    The renderer (:mod:`bsr_sim.camera_render`) and the camera model
-    (:mod:`bsr_localization.camera`) are optional here: if they cannot be imported, the node
-    runs without camera topics and says so once in its log and in its diagnostics.
+    Its parameters: ``camera.*`` and ``marker.*`` (shared with localization, in ``/**``) and
+    ``render.*`` (the simulator's own). If the camera modules cannot be imported (e.g. no
+    OpenCV), the node runs without camera topics and says why in its log and diagnostics.
     """
 
     def __init__(self) -> None:
         self.available = False
         self.reason = ""
-        self._mods: dict[str, Any] = {}
+        self._renderer: Any = None
         try:
             from bsr_localization import camera as cam_mod
+            from bsr_localization import detection as det_mod
             from bsr_sim import camera_render as render_mod
         except ImportError as exc:
             self.reason = f"camera modules not importable ({exc})"
             return
-        self._mods = {"camera": cam_mod, "render": render_mod}
-        self.reason = "renderer integration pending"  # TODO(sim): wire TopDownRenderer
+        self._cam, self._det, self._render = cam_mod, det_mod, render_mod
+        self.available = True
 
     def specs(self) -> tuple[Param, ...]:
         """The parameters the camera needs (empty when unavailable)."""
         if not self.available:
             return ()
-        return tuple(self._mods["camera"].CAMERA_PARAMS) + tuple(
-            self._mods["render"].RENDER_PARAMS)
+        return (tuple(self._cam.CAMERA_PARAMS) + tuple(self._det.MARKER_PARAMS)
+                + tuple(self._render.RENDER_PARAMS))
 
     def setup(self, node: Node, values: Mapping[str, Any], seed: int) -> None:
         """Build the renderer from validated ``values`` and create the publishers."""
-        raise NotImplementedError  # completed when the renderer is committed
+        camera = self._cam.CameraModel(self._cam.CameraSettings.from_flat(values))
+        marker = self._det.MarkerGeometry.from_flat(values)
+        render = self._render.RenderSettings.from_flat(values)
+        self._renderer = self._render.TopDownRenderer(camera, marker, render, seed=seed)
+        self._info = CameraInfo(**camera.to_camera_info())
+        self._info.header.frame_id = "camera"
+        self._pub_image = node.create_publisher(Image, "camera/image_raw", sensor_qos(2))
+        self._pub_info = node.create_publisher(CameraInfo, "camera/camera_info", sensor_qos())
+
+    def publishers(self) -> list[Any]:
+        """The camera's publishers (empty before :meth:`setup`)."""
+        return [self._pub_image, self._pub_info] if self._renderer is not None else []
 
     def publish(self, stamp: Any, state: np.ndarray) -> None:
-        """Render ``state`` and publish image and info stamped ``stamp``."""
-        raise NotImplementedError
+        """Render ``state`` (its pose ``[x, y, theta]``) and publish image and info."""
+        img = self._renderer.render(state[:3])
+        msg = Image()
+        msg.header.stamp = stamp
+        msg.header.frame_id = "camera"
+        msg.height, msg.width = int(img.shape[0]), int(img.shape[1])
+        msg.encoding = "mono8"
+        msg.is_bigendian = 0
+        msg.step = int(img.shape[1])
+        msg.data = img.tobytes()
+        self._info.header.stamp = stamp
+        self._pub_info.publish(self._info)
+        self._pub_image.publish(msg)
 
 
 class SimNode(Node):
@@ -262,8 +287,10 @@ class SimNode(Node):
         self._pub_diag.publish(make_diagnostic_array(self._stamp(), [self._status()]))
 
     def _flush(self) -> None:
-        for pub in (self._pub_diag, self._pub_gt, self._pub_imu):
-            pub.wait_for_all_acked(Duration(seconds=2.0))
+        for pub in [self._pub_diag, self._pub_gt, self._pub_imu, *self._camera.publishers()]:
+            if not pub.wait_for_all_acked(Duration(seconds=2.0)):
+                self.get_logger().warning(f"'{pub.topic_name}': not every subscriber "
+                                          "acknowledged the last messages within 2 s")
 
     # ------------------------------------------------------------------ stepping
     def _advance(self) -> None:
