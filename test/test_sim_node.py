@@ -336,3 +336,28 @@ def test_lockstep_camera_frames_show_the_robot_where_the_ground_truth_is(ros_dom
         truth = odometry_to_state(got[stamp])
         assert math.hypot(fix.x - truth[0], fix.y - truth[1]) < 0.01
         assert fix.yaw is not None and abs(wrap_angle(fix.yaw - truth[2])) < 0.1
+
+
+def test_runaway_publishes_an_error_and_exits_1(ros_domain, node_procs, tmp_path):
+    # literal drag: 3 N of surge beats the 1.2 N drag peak, the speed runs away
+    proc = start_sim(node_procs, tmp_path, {"lockstep_timeout_s": 20.0})
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        pub = client.publisher("thrusters/command", JointState)
+        client.subscribe("imu/data", Imu, callback=lambda m: pub.publish(
+            command(stamp_to_ns(m.header.stamp), [0.75] * 4)))
+        diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
+        client.wait_for(lambda: proc.returncode is not None
+                        and any(d.status[0].level == b"\x02" for d in diags),
+                        timeout=60.0, what="the divergence to stop the simulator",
+                        check_procs=False)
+    assert proc.returncode == 1
+    err = next(d.status[0] for d in diags if d.status[0].level == b"\x02")
+    assert "validity envelope" in err.message
+    last = proc.output().strip().splitlines()[-1]
+    assert last.startswith("simulator: model divergence: surge speed")
+
+
+def test_lockstep_fails_when_nobody_answers_at_start(ros_domain, node_procs, tmp_path):
+    proc = start_sim(node_procs, tmp_path, {"start_timeout_s": 0.5, "start_republish_s": 0.1})
+    assert proc.wait(timeout=30.0) == 1
+    assert "no thruster command answered the first measurements" in proc.output()
