@@ -198,3 +198,35 @@ def test_bad_params_file_exits_nonzero_naming_the_key(ros_domain, tmp_path, text
     res = subprocess.run(argv, env=ros_domain, capture_output=True, text=True, timeout=30)
     assert res.returncode != 0
     assert key in res.stderr
+
+
+def test_serial_backend_drives_the_emulated_mcu_and_keeps_it_fed(ros_domain, node_procs,
+                                                                  tmp_path):
+    from bsr_thrusters.emulator import McuEmulator
+
+    emu = McuEmulator(link_path=tmp_path / "ttyBSR")  # firmware watchdog 150 ms
+    emu.start()
+    try:
+        _start_driver(node_procs, tmp_path, **{"driver.backend": "serial",
+                                               "serial.port": str(tmp_path / "ttyBSR"),
+                                               "driver.cmd_timeout_s": 1.0})
+        fu, fr = 1.0, 0.05
+        front, back = fu / 4 - fr / (4 * A), fu / 4 + fr / (4 * A)
+        want = tuple(round(_expected_pulse(t)) for t in (front, front, back, back))
+        with RosTestClient(ros_domain, procs=node_procs) as client:
+            pub = client.publisher("cmd/wrench", WrenchStamped)
+            client.wait_for_subscribers(pub)
+            t_sent = time.monotonic()
+            pub.publish(_wrench(1, fu, fr))
+            client.spin_for(0.05)
+            assert emu.wait_for(lambda e: e.pulses_us == want, timeout=5), emu.pulses_us
+            # one wrench, then silence: the driver repeats it past the firmware's 150 ms
+            # watchdog until its own 1 s timeout, then sends neutral, disarmed
+            assert emu.wait_for(lambda e: e.pulses_us == (1500,) * 4, timeout=5)
+            held = time.monotonic() - t_sent
+            print(f"serial: command held {held:.3f} s (driver timeout 1.0 s)")
+            assert 0.9 <= held <= 1.3
+            client.spin_for(0.3)
+            assert emu.watchdog_trips == 0
+    finally:
+        emu.stop()

@@ -24,9 +24,12 @@ Neutral (every thrust 0, every pulse neutral)
 
 Backends (``driver.backend``)
     ``sim``: the topics above are the whole output (the simulator consumes
-    ``thrusters/command``). ``serial``: the pulses go to the STM32 through
-    :class:`bsr_thrusters.serial_link.SerialLink` when that module is part of the build
-    (parameters ``serial.*``); otherwise the node refuses to start saying so.
+    ``thrusters/command``). ``serial``: the pulses also go to the STM32 through
+    :class:`bsr_thrusters.serial_link.SerialLink` (parameters ``serial.*``), armed while any
+    thrust is non-zero. Every watchdog tick repeats the fresh command (or neutral, disarmed),
+    so ``driver.cmd_timeout_s`` decides when the thrusters stop and the firmware's own
+    watchdog only acts when this process or the link dies. If the serial module is not part
+    of the build the node refuses ``serial`` saying so.
 """
 
 from __future__ import annotations
@@ -170,13 +173,14 @@ class DriverNode(Node):
         self._cmd_at: float | None = None  # time.monotonic() of the last valid wrench
         self._last_stamp_ns: int | None = None
         self._thrusts = np.zeros(self.geometry.n)
+        self._pulses = self.pwm.neutral()
         self._reason = "no command yet"
         # counters (diagnostics)
         self.commands = 0
         self.rejected = 0
         self.timeouts = 0
         self.not_exact = 0
-        self._worst_age = 0.0
+        self.link_refused = 0
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s.watchdog_period_s, self._on_watchdog, clock=steady)
@@ -202,17 +206,28 @@ class DriverNode(Node):
         applied.header.frame_id = "base_link"
         applied.wrench.force.x = float(wrench[0])
         applied.wrench.torque.z = float(wrench[1])
-        if self._link is not None:
-            self._link.send(pulses.tolist(), armed=bool(np.any(thrusts != 0.0)))
+        self._send_link(pulses, thrusts)
         self._pub_cmd.publish(cmd)
         self._pub_pwm.publish(pwm)
         self._pub_applied.publish(applied)
+
+    def _send_link(self, pulses: np.ndarray, thrusts: np.ndarray) -> None:
+        """Hand the pulses to the serial link (if any), armed while a thrust is non-zero."""
+        if self._link is None:
+            return
+        try:
+            self._link.send([int(p) for p in pulses], armed=bool(np.any(thrusts != 0.0)))
+        except ValueError as exc:  # ProtocolError: pulses outside the protocol's range
+            self.link_refused += 1
+            self.get_logger().error(f"serial link refused pulses {pulses.tolist()}: {exc}",
+                                    throttle_duration_sec=2.0)
 
     def _go_neutral(self, stamp: Any, reason: str) -> None:
         self._active = False
         self._reason = reason
         self._thrusts = np.zeros(self.geometry.n)
-        self._emit(stamp, self._thrusts, self.pwm.neutral(), np.zeros(2))
+        self._pulses = self.pwm.neutral()
+        self._emit(stamp, self._thrusts, self._pulses, np.zeros(2))
         self._publish_diagnostics()
 
     def _latest_stamp(self) -> Any:
@@ -243,23 +258,25 @@ class DriverNode(Node):
         self._active = True
         self._reason = "active" if alloc.exact else "active (wrench beyond the thrusters' reach)"
         self._thrusts = alloc.thrusts
-        self._emit(stamp, alloc.thrusts, self.pwm.to_pulse(alloc.thrusts), alloc.wrench)
+        self._pulses = self.pwm.to_pulse(alloc.thrusts)
+        self._emit(stamp, alloc.thrusts, self._pulses, alloc.wrench)
 
     def _on_watchdog(self) -> None:
         if not self._active or self._cmd_at is None:
-            if self._link is not None:  # keep the firmware fed with neutral
-                self._link.send(self.pwm.neutral().tolist(), armed=False)
+            # keep the firmware fed with neutral
+            self._send_link(self.pwm.neutral(), np.zeros(self.geometry.n))
             return
         age = time.monotonic() - self._cmd_at
-        if age > self.settings.cmd_timeout_s:
-            self.timeouts += 1
-            self._worst_age = max(self._worst_age, age)
-            self.get_logger().warning(
-                f"no wrench for {age:.3f} s (timeout {self.settings.cmd_timeout_s} s): "
-                f"thrusters neutral", throttle_duration_sec=2.0)
-            self._go_neutral(self._latest_stamp(),
-                             f"neutral: command timeout (age {age:.3f} s > "
-                             f"{self.settings.cmd_timeout_s} s)")
+        if age <= self.settings.cmd_timeout_s:
+            self._send_link(self._pulses, self._thrusts)  # repeat: driver.cmd_timeout_s rules
+            return
+        self.timeouts += 1
+        self.get_logger().warning(
+            f"no wrench for {age:.3f} s (timeout {self.settings.cmd_timeout_s} s): "
+            f"thrusters neutral", throttle_duration_sec=2.0)
+        self._go_neutral(self._latest_stamp(),
+                         f"neutral: command timeout (age {age:.3f} s > "
+                         f"{self.settings.cmd_timeout_s} s)")
 
     def _status(self) -> Any:
         level = "OK"
@@ -277,7 +294,8 @@ class DriverNode(Node):
         if self._link is not None:
             st = self._link.stats()
             values.update({"link_state": st.state.value, "frames_sent": st.frames_sent,
-                           "link_errors": st.write_errors, "link_last_error": st.last_error})
+                           "link_errors": st.write_errors, "link_last_error": st.last_error,
+                           "link_refused": self.link_refused})
             if st.state.value != "up" and level == "OK":
                 level = "WARN"
         return make_diagnostic_status(self.get_fully_qualified_name(), level, self._reason,
