@@ -2,7 +2,8 @@
 
 Geometry
 --------
-The camera hangs ``camera.height_m`` (2.6 m, paper Sec. 5.1) above the pool floor and looks
+The camera hangs ``camera.height_m`` (3.6 m: 2.6 m above the rim, paper Sec. 5.1) above the
+pool floor and looks
 straight down. Its optical axis meets the floor at ``camera.position_m`` = (X_c, Y_c) in the
 ``pool`` frame (origin at a floor corner, x along the 3.5 m length, y across the 2.5 m width,
 z up). With ``camera.yaw_rad`` = psi the camera axes, written in ``pool``, are::
@@ -13,8 +14,8 @@ z up). With ``camera.yaw_rad`` = psi the camera axes, written in ``pool``, are::
 
 so with psi = 0 the image reads like a map: pool +x to the right, pool +y up. A pool point
 ``P`` has camera coordinates ``R_cw (P - C)`` with ``C = (X_c, Y_c, height_m)``; the marker on
-the robot lies in the horizontal plane ``z = camera.marker_height_m`` (default 0.5 m above the
-floor, i.e. 2.1 m from the camera).
+the robot lies in the horizontal plane ``z = camera.marker_height_m`` (default 0.4 m above the
+pool floor, i.e. 3.2 m from the camera).
 
 Intrinsics (paper Table 2, printed there transposed as MATLAB does)::
 
@@ -26,31 +27,26 @@ OpenCV's ``projectPoints``/``undistortPoints`` ignore ``K[0, 1]`` (skew); it is 
 explicitly (``u = u_cv + skew * y_d``, with ``y_d = (v - cy)/fy`` the distorted normalized
 ordinate) so that ``K`` is honoured exactly in both directions.
 
-Image size, placement and why the default distortion is not Table 2's radial polynomial
----------------------------------------------------------------------------------------
-At the marker plane (2.1 m) the pool spans 3.5/2.1 = 1.667 by 2.5/2.1 = 1.190 in normalized
-image coordinates, i.e. 920 x 656 px at f = 551 px. The principal point (370, 220) leaves only
-370 px (0.67 normalized) left of and 220 px (0.40) above the optical axis, so the pool cannot be
-centred on the axis: its near edges must sit within those 0.67 / 0.40 and its far corner ends
-up at a normalized radius of about 1.3-1.4. Table 2's radial terms ``(k1, k2, k3) =
-(0.103, -1.330, 3.596)`` stay monotone for every radius (``d r_d / d r >= 0.98``, minimum near
-r = 0.39), so they are invertible, but they are a fit to the calibrated field only: they are
-within 0.5 % of the identity for r <= 0.55, magnify by 1.15 at r = 0.7 (the corner of a
-740 x 440 image centred on the principal point, the size Table 2's (cx, cy) point to) and by
-15 at r = 1.3, with a local slope of about 100. Showing the whole pool at the marker plane with
-Table 2's radial terms would need an image of roughly 8400 x 6600 px in which the far corner is
-stretched a hundredfold -- not a camera. The default therefore keeps Table 2's ``K`` and
-tangential terms ``(p1, p2) = (1.223e-4, -0.002)`` and sets the radial terms to zero, which is
-what Table 2's polynomial amounts to inside its calibrated field (r <= 0.55); Table 2's full
-vector is :data:`TABLE2_DISTORTION` and works wherever the image stays inside that field
-(e.g. a 740 x 440 image). :class:`CameraSettings` checks that the radial polynomial is monotone
-over the whole configured image, so an unusable calibration is refused at start-up.
+Image size and placement (defaults: the whole of Table 2)
+--------------------------------------------------------
+The paper's camera hangs "2.6 m above the ground" (Sec. 5.1). The lab's pool is 1 m deep and
+sunk into the floor, so the camera is 2.6 m above the room floor, which is the pool's rim, and
+``camera.height_m`` = 3.6 m above the pool floor (the ``pool`` frame's z = 0). The marker plane
+defaults to 0.4 m above the pool floor, i.e. 3.2 m from the camera. There the pool spans
+3.5/3.2 = 1.09 by 2.5/3.2 = 0.78 in normalized coordinates, 604 x 430 px at f = 551 px, and
+with the optical axis over (1.75, 1.35) m it fills a 740 x 500 image, whose width is twice
+Table 2's cx (the image size Table 2's principal point points to): x = 0 near u = 26,
+x = 3.5 m near u = 712, y = 2.5 m near v = 6 and y = 0 near v = 485 (Table 2's radial terms
+stretch the corners outward by up to 15 % at the normalized radius 0.7 of the far corner).
+So the defaults are Table 2's ``K`` *and* its full ``plumb_bob`` distortion ``(k1, k2, p1, p2,
+k3) = (0.103, -1.330, 1.223e-4, -0.002, 3.596)``, used inside the field it was calibrated on.
 
-Default image 1024 x 768 (mono8) with the optical axis over (X_c, Y_c) = (1.21, 1.87) m: at the
-default marker plane the pool's x = 0 edge lands near u = 50, its x = 3.5 m edge near u = 968,
-y = 2.5 m near v = 55 and y = 0 near v = 712, i.e. the pool is centred in the frame with about
-50 px to spare on every side. The whole pool stays in view for marker planes from the floor up
-to about 0.67 m above it (:meth:`CameraModel.pool_in_view`). One pixel is about 3.8 mm at 2.1 m.
+The radial polynomial is monotone for every radius (``d r_d / d r >= 0.98``, minimum near
+r = 0.39), so it is invertible, but it is a fit: it magnifies by 1.15 at r = 0.7 and by 15 at
+r = 1.3, with a local slope of about 100 there. :class:`CameraSettings` checks that the radial
+polynomial is monotone over the whole configured image, so an unusable calibration is refused
+at start-up; a closer camera that must see the whole pool needs a wider-angle calibration.
+One pixel is about 5.8 mm at 3.2 m.
 
 Refraction at the water surface is not modelled (the sim renders through air). For a real
 camera the paraxial part of it is absorbed by calibrating ``marker_height_m`` as the apparent
@@ -91,7 +87,7 @@ POOL_DEPTH_M = 1.0  #: pool wall height above the floor [m]
 #: Paper Table 2 distortion in OpenCV order (k1, k2, p1, p2, k3).
 TABLE2_DISTORTION: tuple[float, ...] = (0.103, -1.330, 1.223e-4, -0.002, 3.596)
 #: Default: Table 2's tangential terms, radial terms zero (see the module docstring).
-DEFAULT_DISTORTION: tuple[float, ...] = (0.0, 0.0, 1.223e-4, -0.002, 0.0)
+DEFAULT_DISTORTION: tuple[float, ...] = TABLE2_DISTORTION
 
 #: Declared camera parameters (flat ROS names).
 CAMERA_PARAMS: tuple[Param, ...] = (
@@ -104,13 +100,14 @@ CAMERA_PARAMS: tuple[Param, ...] = (
           "plumb_bob distortion (k1, k2, p1, p2, k3), OpenCV order [-]; Table 2's is "
           "(0.103, -1.330, 1.223e-4, -0.002, 3.596)", kind="float_list", length=5,
           lo=-1e3, hi=1e3),
-    Param("camera.image_width", 1024, "image width [px]", kind="int", lo=16, hi=16384),
-    Param("camera.image_height", 768, "image height [px]", kind="int", lo=16, hi=16384),
-    Param("camera.position_m", [1.21, 1.87], "(x, y) of the optical axis' foot point on the "
+    Param("camera.image_width", 740, "image width [px]", kind="int", lo=16, hi=16384),
+    Param("camera.image_height", 500, "image height [px]", kind="int", lo=16, hi=16384),
+    Param("camera.position_m", [1.75, 1.35], "(x, y) of the optical axis' foot point on the "
           "pool floor, in pool [m]", kind="float_list", length=2, lo=-20.0, hi=20.0),
-    Param("camera.height_m", 2.6, "height of the camera centre above the pool floor [m]",
+    Param("camera.height_m", 3.6, "height of the camera centre above the pool floor [m] "
+          "(2.6 m above the rim of the 1 m deep, in-ground pool)",
           lo=0.05, hi=50.0),
-    Param("camera.marker_height_m", 0.5, "height of the robot's marker plane above the pool "
+    Param("camera.marker_height_m", 0.4, "height of the robot's marker plane above the pool "
           "floor [m]", lo=-5.0, hi=50.0),
     Param("camera.yaw_rad", 0.0, "rotation of the image u axis from pool +x about the "
           "(downward) optical axis, counter-clockwise seen from above [rad]",
@@ -179,11 +176,11 @@ class CameraSettings:
     cy: float = 220.353
     skew: float = 0.238
     distortion: tuple[float, ...] = DEFAULT_DISTORTION
-    image_width: int = 1024
-    image_height: int = 768
-    position_m: tuple[float, ...] = (1.21, 1.87)
-    height_m: float = 2.6
-    marker_height_m: float = 0.5
+    image_width: int = 740
+    image_height: int = 500
+    position_m: tuple[float, ...] = (1.75, 1.35)
+    height_m: float = 3.6
+    marker_height_m: float = 0.4
     yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
