@@ -57,9 +57,7 @@ CASES = [
     ("pool_square", 0.1, "literal", (0.025, 0.04, 0.20)),
     ("pool_square", 0.1, "fossen", (0.025, 0.04, 0.20)),
     ("pool_square", 0.2, "literal", (0.07, 0.09, 0.35)),
-    pytest.param("pool_square", 0.2, "fossen", (0.07, 0.09, 0.35), marks=pytest.mark.xfail(
-        strict=True, reason="measured MSE x = 0.087 m^2 > 0.07: with fossen drag the robot "
-        "tops out at 0.43 m/s and catches up slowly after the initial 140 deg turn")),
+    ("pool_square", 0.2, "fossen", (0.07, 0.09, 0.35)),
 ]
 
 

@@ -38,7 +38,10 @@ zero; here it softens the *state* constraints, which keeps the QP feasible from 
 
 * the surge-speed cap ``|u_k| <= u_cap + s_u eps`` (inside the literal model's envelope,
   whose drag vanishes near 1.0 m/s), and
-* optionally the pool walls ``m <= x_k <= L - m + s_w eps`` (likewise for y and the lower walls).
+* optionally the pool walls ``m - s_w eps <= x_k <= L - m + s_w eps`` (likewise for y), on
+  every ``wall_stride``-th predicted step and the last. ``m`` (``wall_margin``, 5 cm) bounds the
+  robot's *centre*; the hull's clearance is not modelled (the paper's own start of the square
+  experiment has the centre 0.25 m from a wall, heading towards it).
 
 ``eps`` is dimensionless: one unit is ``s_u`` = 1 cm/s of speed or ``s_w`` = 1 cm of position, so
 with rho = 10 a 1 cm/s violation costs as much as a 3 m position error held for one sample, and
@@ -103,7 +106,8 @@ MPC_PARAMS: tuple[Param, ...] = (
     Param("mpc.pool_width", POOL_WIDTH_M, "pool extent along y [m]", lo=0.1, hi=1000.0),
     Param("mpc.wall_stride", 2, "wall constraints on every n-th predicted step (and the last)",
           kind="int", lo=1, hi=100),
-    Param("mpc.wall_margin", 0.1, "distance kept from the walls [m]", lo=0.0, hi=10.0),
+    Param("mpc.wall_margin", 0.05, "distance kept between the robot centre and the walls [m]",
+          lo=0.0, hi=10.0),
     Param("mpc.slack_wall_scale", 0.01, "position violation per slack unit [m]", lo=1e-6, hi=1.0),
     Param("mpc.max_iter", 1000, "OSQP iteration limit per solve", kind="int", lo=1, hi=100000),
     Param("mpc.eps_abs", 1e-3, "OSQP absolute tolerance", lo=1e-12, hi=1.0),
@@ -137,7 +141,7 @@ class MpcSettings:
     pool_length: float = POOL_LENGTH_M
     pool_width: float = POOL_WIDTH_M
     wall_stride: int = 2
-    wall_margin: float = 0.1
+    wall_margin: float = 0.05
     slack_wall_scale: float = 0.01
     max_iter: int = 1000
     eps_abs: float = 1e-3
