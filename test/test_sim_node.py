@@ -326,10 +326,12 @@ def test_lockstep_camera_frames_show_the_robot_where_the_ground_truth_is(ros_dom
     assert set(frames) == {k * T_NS for k in range(0, 11, 2)}  # every 2nd step, t_0..t_10
     assert {stamp_to_ns(m.header.stamp) for m in infos} == set(frames)
     info = infos[0]
-    assert info.distortion_model == "plumb_bob" and (info.width, info.height) == (1024, 768)
-    camera = CameraModel(CameraSettings())
+    camera = CameraModel(CameraSettings())  # the defaults the node ran with
+    assert info.distortion_model == "plumb_bob"
+    assert (info.width, info.height) == (camera.width, camera.height)
+    np.testing.assert_allclose(np.reshape(info.k, (3, 3)), camera.K)
     for stamp, msg in frames.items():
-        assert msg.encoding == "mono8" and msg.step == msg.width == 1024
+        assert msg.encoding == "mono8" and msg.step == msg.width == camera.width
         img = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width)
         fix = fix_from_image(img, camera)
         assert fix is not None, f"no marker found at t = {stamp * 1e-9:.2f} s"
