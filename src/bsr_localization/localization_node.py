@@ -17,10 +17,11 @@ Publishes
 Per image (stamp ``t``)
     1. an image stamped before the last processed one is dropped (no output); one stamped
        exactly like it (a republished frame) gets the same ``odom`` again;
-    2. the IMU readings stamped up to ``t`` are fused in time order (readings stamped later
-       wait for the next image). If IMU readings are arriving (one within the last 0.5 s) but
-       none is stamped ``>= t`` yet, the image waits up to ``localization.imu_wait_s`` of wall
-       time for it, so a lockstep run fuses the same readings whatever the delivery order;
+    2. the IMU readings stamped up to ``t`` are fused in time order, each stamp once (readings
+       stamped later wait for the next image). If IMU readings are arriving (one within the
+       last 0.5 s) but none is stamped ``>= t`` yet, the image waits up to
+       ``localization.imu_wait_s`` of wall time for it, so a lockstep run fuses the same
+       readings whatever the delivery order;
     3. :func:`~bsr_localization.detection.fix_from_image` -> ``camera_fix`` -> gated EKF
        update (:class:`~bsr_localization.kalman.PoseEKF`); a missed detection (or an
        unreadable image) only predicts;
@@ -211,6 +212,7 @@ class LocalizationNode(Node):
         self._t0_ns: int | None = None      # filter time origin (first stamp seen)
         self._imu: list[tuple[int, float | None, float | None]] = []
         self._imu_latest_ns: int | None = None
+        self._imu_fused_ns: int | None = None  # stamp of the last fused IMU reading
         self._imu_wall = -math.inf  # time.monotonic() of the last IMU reading
         self._last_image_ns: int | None = None
         self._last_odom: Odometry | None = None
@@ -218,7 +220,8 @@ class LocalizationNode(Node):
         self._info_key: tuple | None = None
         self.counts: dict[str, int] = dict.fromkeys(
             ("images", "fixes", "missed", "bad_images", "old_frames", "repeated_frames",
-             "odom", "imu", "imu_bad", "camera_info_rejected", "imu_waits_expired"), 0)
+             "odom", "imu", "imu_bad", "imu_repeated_or_old", "camera_info_rejected",
+             "imu_waits_expired"), 0)
         self._last_problem = ""
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -268,7 +271,11 @@ class LocalizationNode(Node):
             return
         ns = stamp_to_ns(msg.header.stamp)
         self.counts["imu"] += 1
-        self._imu.append((ns, yaw, rate))
+        if (self._imu_fused_ns is not None and ns <= self._imu_fused_ns) or any(
+                r[0] == ns for r in self._imu[-8:]):
+            self.counts["imu_repeated_or_old"] += 1  # e.g. the sim republishing t_0
+        else:
+            self._imu.append((ns, yaw, rate))
         if len(self._imu) > _IMU_BUFFER:
             del self._imu[: len(self._imu) - _IMU_BUFFER]
         self._imu_wall = time.monotonic()
@@ -338,6 +345,7 @@ class LocalizationNode(Node):
         self._imu = [r for r in self._imu if r[0] > ns]
         for r_ns, yaw, rate in due:
             self.ekf.update_imu(self._t(r_ns), yaw=yaw, yaw_rate=rate)
+            self._imu_fused_ns = r_ns
 
     def _detect(self, msg: Image) -> CameraFix | None:
         try:
