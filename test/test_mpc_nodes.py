@@ -253,6 +253,7 @@ def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain)
         t_zero = time.monotonic()
         wz = wrenches[n_last].wrench
         assert wz.force.x == 0.0 and wz.torque.z == 0.0
+        assert stamp_to_ns(wrenches[n_last].header.stamp) == s_last  # the last answered stamp
         assert stale_s <= t_zero - t_sent < stale_s + 1.5
         client.wait_for(lambda: _diag_says(diags, "stale odometry"), timeout=5,
                         what="diagnostics saying the odometry is stale")

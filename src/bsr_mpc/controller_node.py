@@ -19,14 +19,16 @@ Publishes
       controller ran ``solver_status``, ``applied``, ``iterations``, ``slack``,
       ``compute_ms``, ``qp_ms``, ``clipped`` (``applied = zero`` when it did not);
     * a summary every ``controller.diagnostics_period_s`` (steady clock) and at once when the
-      odometry goes stale: counters (answered, ignored_old_stamp, invalid_odometry,
-      stale_events, fallback_plan, fallback_neutral, before_start, no_reference,
-      bad_reference), odometry age, last solver values, ``max_compute_ms``, ``last_fault``;
-      level WARN while stale.
+      odometry goes stale: counters (answered, repeated_stamp, ignored_old_stamp,
+      invalid_odometry, stale_events, fallback_plan, fallback_neutral, before_start,
+      no_reference, bad_reference), odometry age, last solver values, ``max_compute_ms``,
+      ``last_fault``; level WARN while stale.
 
 Per odometry (in arrival order):
 
-* stamp not newer than the last answered one: ignored (counted);
+* stamp older than the last answered one: ignored (counted);
+* stamp equal to it (the same measurement again, as the lockstep simulator republishes its
+  first one until it is answered): the same wrench again, no new controller step (counted);
 * otherwise it is answered. ``t`` = odometry stamp - reference ``header.stamp`` [s];
 * zero wrench while there is no reference or ``t < 0`` (before the start);
 * zero wrench for a non-finite odometry (reported in the diagnostics);
@@ -37,11 +39,16 @@ Per odometry (in arrival order):
 
 Watchdog: a steady-clock timer checks the age of the last answered odometry (receipt time on
 the steady clock, so a frozen ``/clock`` cannot hide it). Older than
-``controller.stale_odom_s``: one zero wrench (stamped with the node clock) and a WARN
-diagnostic saying the odometry is stale; normal answers resume with the next new odometry.
+``controller.stale_odom_s``: one zero wrench and a WARN diagnostic saying the odometry is
+stale; normal answers resume with the next new odometry. The zero wrench carries the stamp of
+the last answered odometry: a thruster driver applies it at once, while the lockstep
+simulator, which already has its answer for that stamp, does not mistake it for the answer to
+a later measurement (a wall-clock stall of the lockstep loop is then harmless).
 
 Whenever a zero wrench replaces the controller's output, the controller is reset with zero
-previous input, so its increment limits start again from what was really commanded.
+previous input, so its increment limits start again from what was really commanded. After a
+stale zero wrench this is done only on the wall clock (``use_sim_time`` false): in lockstep
+that wrench is never applied, and the plant still has the previous command.
 """
 
 from __future__ import annotations
@@ -151,15 +158,17 @@ class ControllerNode(Node):
         self.reference: Trajectory | None = None
         self.ref_start_ns = 0
         self._last_stamp_ns: int | None = None
+        self._last_wrench: tuple[float, float] | None = None  # answer to _last_stamp_ns
         self._last_rx: float | None = None  # steady clock [s] of the last answered odometry
         self._stale = False
         self._zeroed = True  # the last command sent was a replacement zero wrench
         # diagnostics state
         self.state = "waiting for odometry"
         self.last_info: Any = None
-        self.counts = {"answered": 0, "ignored_old_stamp": 0, "invalid_odometry": 0,
-                       "stale_events": 0, "fallback_plan": 0, "fallback_neutral": 0,
-                       "before_start": 0, "no_reference": 0, "bad_reference": 0}
+        self.counts = {"answered": 0, "repeated_stamp": 0, "ignored_old_stamp": 0,
+                       "invalid_odometry": 0, "stale_events": 0, "fallback_plan": 0,
+                       "fallback_neutral": 0, "before_start": 0, "no_reference": 0,
+                       "bad_reference": 0}
         self._max_compute_s = 0.0
         self._last_fault = ""
 
@@ -171,6 +180,7 @@ class ControllerNode(Node):
                                  self._on_reference, latched_qos())
         self.create_subscription(Odometry, "odom", self._on_odom, sensor_qos())
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
         watch = min(0.05, s.stale_odom_s / 4.0)
         self.create_timer(watch, self._on_watchdog, clock=self._steady)
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics, clock=self._steady)
@@ -197,7 +207,13 @@ class ControllerNode(Node):
     def _on_odom(self, msg: Any) -> None:
         stamp_ns = stamp_to_ns(msg.header.stamp)
         if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
-            self.counts["ignored_old_stamp"] += 1
+            if stamp_ns == self._last_stamp_ns and self._last_wrench is not None:
+                # the same measurement again (the lockstep simulator republishes its first
+                # one until answered): repeat the answer, do not step the controller again
+                self.counts["repeated_stamp"] += 1
+                self._publish_wrench(msg.header.stamp, *self._last_wrench)
+            else:
+                self.counts["ignored_old_stamp"] += 1
             return
         self._last_stamp_ns = stamp_ns
         self._last_rx = time.monotonic()
@@ -211,7 +227,8 @@ class ControllerNode(Node):
             tau = np.zeros(2)
         else:
             self._zeroed = False
-        self._publish_wrench(msg.header.stamp, float(tau[0]), float(tau[1]))
+        self._last_wrench = (float(tau[0]), float(tau[1]))
+        self._publish_wrench(msg.header.stamp, *self._last_wrench)
         self.state = message
         if level != "OK":
             self._last_fault = message
@@ -282,8 +299,10 @@ class ControllerNode(Node):
             reason = (f"stale odometry: last received {age:.2f} s ago (limit "
                       f"{self.settings.stale_odom_s} s), zero wrench")
             self.get_logger().warning(reason)
-            self._zero_command()
-            self._publish_wrench(self.get_clock().now().to_msg(), 0.0, 0.0)
+            if not self._sim_time:
+                self._zero_command()
+                self._last_wrench = (0.0, 0.0)
+            self._publish_wrench(ns_to_stamp(self._last_stamp_ns), 0.0, 0.0)
             self.state = self._last_fault = reason
             self._publish_diagnostics()
 
