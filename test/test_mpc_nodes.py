@@ -224,7 +224,13 @@ def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain)
         assert float(vals["compute_ms"]) > 0.0 and int(vals["iterations"]) > 0
         assert len(preds[-1].poses) == 25 and preds[-1].header.frame_id == "pool"
 
-        # an odometry not newer than the last answered one is ignored
+        # the same measurement again gets the same answer (no second controller step) ...
+        odom.publish(_odom(stamps[-1], ref.x0))
+        client.wait_for(lambda: len(_wrench_for(wrenches, stamps[-1])) == 2, timeout=10,
+                        what="the repeated answer")
+        again = _wrench_for(wrenches, stamps[-1])[1].wrench
+        assert [again.force.x, again.torque.z] == taus[-1].tolist()
+        # ... and an older one is ignored
         n_before = len(wrenches)
         odom.publish(_odom(stamps[1], ref.x0))
         # a non-finite one is answered with zero and reported
@@ -265,6 +271,9 @@ def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain)
     (CTRL_MOD, "controller", "controller.stale_odom_s: -1.0", "controller.stale_odom_s"),
     (CTRL_MOD, "controller", "controller.type: fuzzy", "controller.type"),
     (TRAJ_MOD, "trajectory_publisher", "trajectory.speed: 2.0", "trajectory.speed"),
+    (TRAJ_MOD, "trajectory_publisher",
+     "trajectory.name: waypoints\n    trajectory.waypoints: no_such_file.csv",
+     "trajectory.waypoints"),
 ])
 def test_bad_parameter_file_refused_naming_the_key(node_procs, tmp_path, module, node,
                                                    yaml_body, key) -> None:

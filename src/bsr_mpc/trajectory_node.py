@@ -297,7 +297,8 @@ class TrajectoryNode(Node):
             self.trajectory = make_trajectory(
                 s.name, speed=s.speed, waypoints=s.waypoints if s.name == "waypoints" else None)
         except TrajectoryError as exc:
-            raise ConfigError(f"trajectory '{s.name}': {exc}") from exc
+            key = "trajectory.waypoints" if s.name == "waypoints" else "trajectory.name"
+            raise ConfigError(f"parameter '{key}': {exc}") from exc
         feas = self.trajectory.check_feasible(self.model, u_cap=s.u_cap,
                                               wall_margin=s.wall_margin)
         if not feas.ok:
