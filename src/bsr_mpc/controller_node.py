@@ -83,6 +83,7 @@ from bsr_ros.convert import (
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
 from bsr_ros.qos import command_qos, diagnostics_qos, latched_qos, sensor_qos
+from bsr_sim.runner import make_controller
 
 __all__ = ["CONTROLLER_NODE_PARAMS", "NODE_NAME", "ControllerNode", "ControllerNodeSettings",
            "main"]
@@ -139,8 +140,6 @@ class ControllerNode(Node):
     NODE_NAME = NODE_NAME
 
     def __init__(self, **kwargs: Any) -> None:
-        from bsr_sim.runner import make_controller
-
         super().__init__(NODE_NAME, **kwargs)
         specs = CONTROLLER_NODE_PARAMS + MPC_PARAMS + BACKSTEPPING_PARAMS + MODEL_PARAMS
         values = declare_and_validate(self, specs)
