@@ -19,69 +19,105 @@ from bsr_localization.camera import (
 from bsr_model.config import ConfigError
 
 FX, FY, CX, CY, SKEW = 551.746, 550.579, 370.092, 220.353, 0.238
+# default placement: optical axis over (1.75, 1.35) m, camera 3.6 m above the pool floor,
+# marker plane 0.4 m above it, so the marker plane is DEPTH = 3.2 m from the camera
+X0, Y0, DEPTH = 1.75, 1.35, 3.2
 
 
 def _pinhole(**kw) -> CameraModel:
     return CameraModel(CameraSettings(distortion=(0.0,) * 5, **kw))
 
 
+def _plumb_bob(x: float, y: float) -> tuple[float, float]:
+    """Table 2's plumb_bob model written out (Brown-Conrady, OpenCV's coefficient order)."""
+    k1, k2, p1, p2, k3 = 0.103, -1.330, 1.223e-4, -0.002, 3.596
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return xd, yd
+
+
+def _pixel(xd: float, yd: float) -> tuple[float, float]:
+    """Distorted normalized coordinates through Table 2's K (with its skew) by hand."""
+    return FX * xd + SKEW * yd + CX, FY * yd + CY
+
+
 def test_defaults_are_table2_intrinsics() -> None:
     s = CameraSettings()
     assert (s.fx, s.fy, s.cx, s.cy, s.skew) == (FX, FY, CX, CY, SKEW)
-    assert s.height_m == 2.6
     assert TABLE2_DISTORTION == (0.103, -1.330, 1.223e-4, -0.002, 3.596)
-    # the default keeps Table 2's tangential terms (the radial ones: see the module docstring)
-    assert s.distortion[2:4] == TABLE2_DISTORTION[2:4]
+    # the whole of Table 2: K and its full plumb_bob distortion
+    assert s.distortion == TABLE2_DISTORTION
+    assert (s.image_width, s.image_height) == (740, 500)
+    assert s.position_m == (X0, Y0)
+    assert (s.height_m, s.marker_height_m) == (3.6, 0.4)
+    assert s.height_m - s.marker_height_m == pytest.approx(DEPTH)
 
 
 def test_hand_decoded_pinhole_projection() -> None:
-    # camera over (1.21, 1.87) at 2.6 m, marker plane 0.5 m: depth 2.1 m. A point 0.42 m
-    # along +x and 0.21 m along -y of the axis has normalized (0.42/2.1, 0.21/2.1) = (0.2, 0.1)
+    # camera over (1.75, 1.35) at 3.6 m, marker plane 0.4 m: depth 3.2 m. A point 0.64 m
+    # along +x and 0.32 m along -y of the axis has normalized (0.64/3.2, 0.32/3.2) = (0.2, 0.1)
     # (image v grows towards -y), so u = 551.746*0.2 + 0.238*0.1 + 370.092 = 480.4650 and
     # v = 550.579*0.1 + 220.353 = 275.4109.
     cam = _pinhole()
-    px = cam.project([1.21 + 0.42, 1.87 - 0.21, 0.5])
+    px = cam.project([1.75 + 0.64, 1.35 - 0.32, 0.4])
     np.testing.assert_allclose(px, [[480.4650, 275.4109]], atol=1e-9)
-    np.testing.assert_allclose(cam.pixel_to_pool(px), [[1.63, 1.66]], atol=1e-12)
+    np.testing.assert_allclose(cam.pixel_to_pool(px), [[2.39, 1.03]], atol=1e-12)
     # the optical axis' foot point lands on the principal point, at any height
-    np.testing.assert_allclose(cam.project([[1.21, 1.87, 0.0], [1.21, 1.87, 1.0]]),
+    np.testing.assert_allclose(cam.project([[X0, Y0, 0.0], [X0, Y0, 1.0]]),
                                [[CX, CY], [CX, CY]], atol=1e-9)
 
 
 def test_hand_decoded_camera_yaw() -> None:
     # yaw 90 deg: image u runs along pool +y, image v along pool +x
     cam = _pinhole(yaw_rad=math.pi / 2)
-    px = cam.project([1.21 + 0.21, 1.87 + 0.42, 0.5])
+    px = cam.project([X0 + 0.32, Y0 + 0.64, 0.4])
     np.testing.assert_allclose(px, [[FX * 0.2 + SKEW * 0.1 + CX, FY * 0.1 + CY]], atol=1e-9)
 
 
 def test_hand_decoded_table2_distortion() -> None:
-    # normalized ideal point (0.5, 0) through Table 2's plumb_bob, written out by hand:
+    # the default camera is Table 2's: ideal normalized points on the marker plane (depth
+    # 3.2 m) through the plumb_bob formula and K written out above
     k1, k2, p1, p2, k3 = TABLE2_DISTORTION
-    x, y = 0.5, 0.0
+    x, y = 0.5, 0.0  # on the u axis only k1, k2, k3 and p2 act
     r2 = x * x + y * y
     radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3  # 0.9988125
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)  # 0.49790625
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y  # 3.0575e-5
     assert radial == pytest.approx(0.9988125)
-    cam = CameraModel(CameraSettings(distortion=TABLE2_DISTORTION, image_width=740,
-                                     image_height=440))
-    px = cam.project([1.21 + 0.5 * 2.1, 1.87 - 0.0, 0.5])
+    assert (xd, yd) == pytest.approx(_plumb_bob(x, y), abs=1e-15)
+    cam = CameraModel()
+    px = cam.project([X0 + 0.5 * DEPTH, Y0 - 0.0, 0.4])
     np.testing.assert_allclose(px, [[FX * xd + SKEW * yd + CX, FY * yd + CY]], atol=1e-9)
+    # off both axes every term acts: normalized (0.4, 0.25) is 1.28 m along +x and 0.8 m
+    # along -y of the axis -> pixel (589.5328, 357.3446)
+    xd, yd = _plumb_bob(0.4, 0.25)
+    px = cam.project([X0 + 0.4 * DEPTH, Y0 - 0.25 * DEPTH, 0.4])
+    np.testing.assert_allclose(px, [_pixel(xd, yd)], atol=1e-9)
+    np.testing.assert_allclose(px, [[589.5328, 357.3446]], atol=1e-4)
+    np.testing.assert_allclose(cam.pixel_to_pool(px), [[X0 + 1.28, Y0 - 0.8]], atol=1e-9)
+    # the pool's far corners on the marker plane, normalized radius 0.65 and 0.70: Table 2
+    # stretches them outward by 8 % and 14 %, and they still land inside the 740 x 500 image
+    # (0, 2.5): normalized (-1.75/3.2, -1.15/3.2) -> pixel (42.235, 5.759)
+    # (3.5, 0): normalized (1.75/3.2, 1.35/3.2) -> pixel (712.083, 483.966)
+    corners = [(0.0, 2.5), (3.5, 0.0)]
+    px = cam.project([[cx, cy, 0.4] for cx, cy in corners])
+    hand = [_pixel(*_plumb_bob((cx - X0) / DEPTH, (Y0 - cy) / DEPTH)) for cx, cy in corners]
+    np.testing.assert_allclose(px, hand, atol=1e-9)
+    np.testing.assert_allclose(px, [[42.235, 5.759], [712.083, 483.966]], atol=1e-3)
+    np.testing.assert_allclose(cam.pixel_to_pool(px), corners, atol=1e-9)
 
 
 @pytest.mark.parametrize("table2", [False, True])
 def test_pixel_to_pool_inverts_project_over_the_image(table2: bool) -> None:
-    if table2:  # Table 2's full polynomial on the image it was calibrated for
-        s = CameraSettings(distortion=TABLE2_DISTORTION, image_width=740, image_height=440,
-                           position_m=(1.75, 1.25))
-    else:
-        s = CameraSettings()
+    # the default (Table 2's full polynomial, on the image it was calibrated for) and a pinhole
+    s = CameraSettings() if table2 else CameraSettings(distortion=(0.0,) * 5)
     cam = CameraModel(s)
     u, v = np.meshgrid(np.linspace(0, s.image_width - 1, 41), np.linspace(0, s.image_height - 1,
                                                                            31))
     px = np.column_stack([u.ravel(), v.ravel()])
-    for z in (0.0, 0.5, 1.0):
+    for z in (0.0, 0.4, 1.0):
         xy = cam.pixel_to_pool(px, z)
         assert np.all(np.isfinite(xy))
         back = cam.project(np.column_stack([xy, np.full(len(xy), z)]))
@@ -91,8 +127,7 @@ def test_pixel_to_pool_inverts_project_over_the_image(table2: bool) -> None:
 def test_undistortion_needs_more_than_opencv_default_iterations() -> None:
     # OpenCV's default criteria stop after 5 iterations; near Table 2's field corners that is
     # visibly wrong, which is why the model iterates to convergence.
-    s = CameraSettings(distortion=TABLE2_DISTORTION, image_width=740, image_height=440)
-    cam = CameraModel(s)
+    cam = CameraModel()  # Table 2's polynomial
     corner = np.array([[0.0, 0.0]])
     k_no_skew = np.array([[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]])
     # skew moves the corner by 0.238 * 0.4 px; undo it before calling OpenCV (which ignores it)
@@ -106,11 +141,10 @@ def test_undistortion_needs_more_than_opencv_default_iterations() -> None:
 
 
 def test_project_agrees_with_numpy_distortion_model() -> None:
-    cam = CameraModel(CameraSettings(distortion=TABLE2_DISTORTION, image_width=740,
-                                     image_height=440))
+    cam = CameraModel()
     rng = np.random.default_rng(0)
     xy = rng.uniform(-0.7, 0.7, (200, 2))
-    pts = cam.center + np.column_stack([xy * 2.1, np.full(200, 2.1)]) @ cam.R_wc.T
+    pts = cam.center + np.column_stack([xy * DEPTH, np.full(200, DEPTH)]) @ cam.R_wc.T
     d = cam.distort_normalized(xy)
     expected = np.column_stack([FX * d[:, 0] + SKEW * d[:, 1] + CX, FY * d[:, 1] + CY])
     np.testing.assert_allclose(cam.project(pts), expected, atol=1e-6)
@@ -118,25 +152,34 @@ def test_project_agrees_with_numpy_distortion_model() -> None:
 
 def test_whole_pool_in_view_at_the_marker_plane() -> None:
     cam = CameraModel()
-    assert cam.pool_in_view(margin_px=20)  # default marker plane, 0.5 m
-    assert cam.pool_in_view(0.0, margin_px=20)  # floor
-    assert cam.pool_in_view(0.65)
-    assert not cam.pool_in_view(0.8)  # closer to the camera the pool outgrows the image
-    assert cam.ground_sample_distance() == pytest.approx(2.1 / FX)
+    # default marker plane, 0.4 m: the corner (0, 2.5) lands at v = 5.76 (hand-decoded above)
+    assert cam.pool_in_view(margin_px=5)
+    assert not cam.pool_in_view(margin_px=6)
+    assert cam.pool_in_view(0.0, margin_px=30)  # floor
+    assert not cam.pool_in_view(0.5)  # closer to the camera the pool outgrows the image
+    assert cam.ground_sample_distance() == pytest.approx(DEPTH / FX)  # 5.8 mm/px
+    # pinhole by hand: the edge y = 2.5 m, 1.15 m beyond the axis, reaches v = 0 at the depth
+    # 1.15 * fy / cy = 2.8735 m, i.e. z = 0.7265 m; the other edges leave later (x = 0 at
+    # depth 1.75 fx / cx = 2.609 m, x = 3.5 at 1.75 fx / (739 - cx) = 2.617 m, y = 0 at
+    # 1.35 fy / (499 - cy) = 2.667 m)
+    pin = _pinhole()
+    assert pin.pool_in_view(0.72)
+    assert not pin.pool_in_view(0.733)
 
 
 def test_points_behind_the_camera_are_nan() -> None:
     cam = CameraModel()
-    px = cam.project([[1.0, 1.0, 3.0], [1.0, 1.0, 0.5]])
+    px = cam.project([[1.0, 1.0, 4.0], [1.0, 1.0, 0.4]])  # camera at 3.6 m
     assert np.all(np.isnan(px[0])) and np.all(np.isfinite(px[1]))
     with pytest.raises(ValueError, match="below the camera"):
-        cam.pixel_to_pool([[10.0, 10.0]], plane_z=2.7)
+        cam.pixel_to_pool([[10.0, 10.0]], plane_z=3.7)
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
         cam.project([[1.0, 2.0]])
 
 
 def test_non_monotone_distortion_over_the_image_is_refused() -> None:
-    # barrel k1 = -0.5 folds back at r = 0.816 (r_d = 0.544), inside a 1024 x 768 image
+    # barrel k1 = -0.5 folds back at r = 0.816 (r_d = 0.544), inside the default 740 x 500
+    # image (its corner (739, 499) is at r_d = hypot(368.9/fx, 278.6/fy) = 0.84)
     with pytest.raises(ConfigError, match="camera.distortion.*cannot be inverted"):
         CameraSettings(distortion=(-0.5, 0.0, 0.0, 0.0, 0.0))
     # the same lens is fine on a small image that stays inside r_d < 0.54
@@ -146,7 +189,9 @@ def test_non_monotone_distortion_over_the_image_is_refused() -> None:
 
 def test_settings_validation_names_the_key() -> None:
     with pytest.raises(ConfigError, match="camera.marker_height_m"):
-        CameraSettings(marker_height_m=2.6)
+        CameraSettings(marker_height_m=3.6)  # the camera's own height
+    with pytest.raises(ConfigError, match="camera.marker_height_m"):
+        CameraSettings(marker_height_m=3.56)  # less than 5 cm below it
     with pytest.raises(ConfigError, match="camera.distortion"):
         CameraSettings.from_flat({"camera.distortion": [0.1, 0.2]})
     with pytest.raises(ConfigError, match="unknown parameter 'camera.fxx'"):
@@ -160,11 +205,11 @@ def test_camera_info_round_trip() -> None:
     cam = CameraModel()
     info = cam.to_camera_info()
     assert info["distortion_model"] == "plumb_bob"
-    assert (info["width"], info["height"]) == (1024, 768)
+    assert (info["width"], info["height"]) == (740, 500)
     assert info["k"] == [FX, SKEW, CX, 0.0, FY, CY, 0.0, 0.0, 1.0]
     assert info["p"] == [FX, SKEW, CX, 0.0, 0.0, FY, CY, 0.0, 0.0, 0.0, 1.0, 0.0]
     assert info["r"] == [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
-    assert len(info["d"]) == 5
+    assert info["d"] == [0.103, -1.330, 1.223e-4, -0.002, 3.596]
     other = CameraSettings(position_m=(1.0, 1.0))
     back = CameraSettings.from_camera_info(info, base=other)
     assert back == other.replace(distortion=tuple(info["d"]))

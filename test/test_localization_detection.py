@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bsr_localization.camera import TABLE2_DISTORTION, CameraModel, CameraSettings
+from bsr_localization.camera import CameraModel, CameraSettings
 from bsr_localization.detection import (
     UNKNOWN_VARIANCE,
     DetectionSettings,
@@ -21,6 +21,12 @@ from bsr_model.config import ConfigError
 from bsr_sim.camera_render import RenderSettings, TopDownRenderer
 
 FX, FY, CX, CY, SKEW = 551.746, 550.579, 370.092, 220.353, 0.238
+# default placement: optical axis over (1.75, 1.35) m, marker plane 3.2 m below the camera
+X0, Y0, DEPTH = 1.75, 1.35, 3.2
+SIZE = (500, 740)  # default image (rows, columns)
+# the default marker (radius 0.08 m, hole 0.022 m, 0.04 m ahead) seen at 3.2 m: radius
+# 0.08/3.2*fx = 13.79 px, hole 3.79 px, 6.90 px ahead; drawn at the nearest 1/16 px
+R_PX, HOLE_PX, OFFSET_PX = 13.8125, 3.8125, 6.875
 CLEAN = RenderSettings(noise_std=0.0, blur_sigma_px=0.0)
 
 
@@ -33,9 +39,9 @@ def _wrap(a: float) -> float:
 
 
 def _pool_grid(n_x: int = 9, n_y: int = 7, seed: int = 0) -> np.ndarray:
-    """Poses over the whole area the robot's centre can reach (0.15 m from the walls)."""
+    """Poses over the whole area the robot's centre can reach (0.1 m from the walls)."""
     rng = np.random.default_rng(seed)
-    gx, gy = np.meshgrid(np.linspace(0.15, 3.35, n_x), np.linspace(0.15, 2.35, n_y))
+    gx, gy = np.meshgrid(np.linspace(0.1, 3.4, n_x), np.linspace(0.1, 2.4, n_y))
     return np.column_stack([gx.ravel(), gy.ravel(), rng.uniform(-math.pi, math.pi, gx.size)])
 
 
@@ -51,7 +57,7 @@ def _errors(cam: CameraModel, renderer: TopDownRenderer, poses: np.ndarray):
 
 
 def _marker_image(center: tuple[float, float], radius: float, hole: tuple[float, float] | None,
-                  hole_radius: float, size: tuple[int, int] = (768, 1024)) -> np.ndarray:
+                  hole_radius: float, size: tuple[int, int] = SIZE) -> np.ndarray:
     """A marker drawn directly with OpenCV (sub-pixel centres, anti-aliased)."""
     img = np.full(size, 60, np.uint8)
     s = 16
@@ -67,78 +73,73 @@ def _marker_image(center: tuple[float, float], radius: float, hole: tuple[float,
 
 
 def test_opencv_drawn_marker_decoded_by_hand() -> None:
-    # disc centre at pixel (300.25, 400.5), hole 10.5 px to the right (+u = pool +x)
-    img = _marker_image((300.25, 400.5), 21.0, (310.75, 400.5), 6.0)
+    # disc centre at pixel (300.25, 400.5), hole 6.875 px to the right (+u = pool +x)
+    img = _marker_image((300.25, 400.5), R_PX, (300.25 + OFFSET_PX, 400.5), HOLE_PX)
     det = detect(img)
     assert det is not None and det.candidates == 1
-    # a binary contour's centroid is good to about 0.1 px (0.4 mm at 2.1 m)
+    # a binary contour's centroid is good to about 0.1 px (0.6 mm at 3.2 m)
     np.testing.assert_allclose(det.center_px, (300.25, 400.5), atol=0.1)
     assert det.hole_px is not None
-    np.testing.assert_allclose(det.hole_px, (310.75, 400.5), atol=0.15)
+    np.testing.assert_allclose(det.hole_px, (300.25 + OFFSET_PX, 400.5), atol=0.15)
     # through the pinhole camera by hand: y_n = (v - cy)/fy, x_n = (u - cx - skew y_n)/fx,
-    # depth 2.1 m below a camera over (1.21, 1.87); image v grows towards pool -y
+    # depth 3.2 m below a camera over (1.75, 1.35); image v grows towards pool -y
     yn = (400.5 - CY) / FY
     xn = (300.25 - CX - SKEW * yn) / FX
     fix = fix_from_image(img, _pinhole())
     assert fix is not None
-    assert fix.x == pytest.approx(1.21 + 2.1 * xn, abs=4e-4)
-    assert fix.y == pytest.approx(1.87 - 2.1 * yn, abs=4e-4)
+    assert fix.x == pytest.approx(X0 + DEPTH * xn, abs=4e-4)
+    assert fix.y == pytest.approx(Y0 - DEPTH * yn, abs=4e-4)
     assert fix.yaw == pytest.approx(0.0, abs=0.02)
     np.testing.assert_allclose(np.diag(fix.covariance), [0.003**2, 0.003**2, 0.03**2])
 
 
 def test_rendered_frame_decoded_by_hand() -> None:
-    # robot at pool (1.63, 1.66) facing +x: 0.42 m along +x and 0.21 m along -y from the
-    # optical axis at a depth of 2.1 m -> normalized (0.2, 0.1) -> pixel
+    # robot at pool (2.39, 1.03) facing +x: 0.64 m along +x and 0.32 m along -y from the
+    # optical axis at a depth of 3.2 m -> normalized (0.2, 0.1) -> pixel
     # (551.746*0.2 + 0.238*0.1 + 370.092, 550.579*0.1 + 220.353) = (480.4650, 275.4109);
-    # the hole, 0.04 m further along +x, 0.04/2.1*551.746 = 10.5094 px to the right.
+    # the hole, 0.04 m further along +x, 0.04/3.2*551.746 = 6.8968 px to the right.
     cam = _pinhole()
-    img = TopDownRenderer(cam, settings=CLEAN).render([1.63, 1.66, 0.0])
+    img = TopDownRenderer(cam, settings=CLEAN).render([2.39, 1.03, 0.0])
     det = detect(img)
     assert det is not None
     np.testing.assert_allclose(det.center_px, (480.4650, 275.4109), atol=0.1)
     assert det.hole_px is not None
-    np.testing.assert_allclose(det.hole_px, (480.4650 + 10.5094, 275.4109), atol=0.15)
+    np.testing.assert_allclose(det.hole_px, (480.4650 + 6.8968, 275.4109), atol=0.15)
     # facing +y (pool) is facing up in the image (-v)
-    det = detect(TopDownRenderer(cam, settings=CLEAN).render([1.63, 1.66, math.pi / 2]))
+    det = detect(TopDownRenderer(cam, settings=CLEAN).render([2.39, 1.03, math.pi / 2]))
     assert det is not None and det.hole_px is not None
-    assert det.hole_px[1] == pytest.approx(275.4109 - 0.04 / 2.1 * FY, abs=0.15)
+    assert det.hole_px[1] == pytest.approx(275.4109 - 0.04 / 3.2 * FY, abs=0.15)
 
 
 def test_noise_free_fixes_over_the_whole_pool() -> None:
+    # the default camera: Table 2's K and full distortion, the pool's corners at r = 0.7
     cam = CameraModel()
     pos, yaw = _errors(cam, TopDownRenderer(cam, settings=CLEAN), _pool_grid())
     rms = float(np.sqrt(np.mean(pos**2)))
-    assert rms <= 0.01 and pos.max() <= 0.01  # required; measured about 0.25 mm RMS
-    assert rms <= 0.002  # half a pixel (3.8 mm) would already be a bug
+    assert rms <= 0.01 and pos.max() <= 0.01  # required; measured about 0.45 mm RMS
+    assert rms <= 0.002  # half a pixel (2.9 mm) would already be a bug
     assert np.max(np.abs(yaw)) < 0.05
 
 
-def test_noisy_blurred_fixes_over_the_whole_pool() -> None:
+@pytest.mark.parametrize("noisy", [RenderSettings(),  # the renderer's defaults: 2 levels, 0.6 px
+                                   RenderSettings(noise_std=10.0, blur_sigma_px=1.0)])
+def test_noisy_blurred_fixes_over_the_whole_pool(noisy: RenderSettings) -> None:
     cam = CameraModel()
-    noisy = RenderSettings(noise_std=10.0, blur_sigma_px=1.0)
     pos, yaw = _errors(cam, TopDownRenderer(cam, settings=noisy, seed=5), _pool_grid(seed=1))
     rms = float(np.sqrt(np.mean(pos**2)))
-    assert rms <= 0.03  # required; measured well below 1 mm
+    assert rms <= 0.03  # required; measured about 0.35 mm and 0.7 mm RMS (1.6 mm max)
     assert float(np.sqrt(np.mean(yaw**2))) < 0.05
 
 
 def test_table2_distortion_field() -> None:
-    # Table 2's full polynomial on a 740 x 440 image (its calibrated field), camera over the
-    # pool centre: poses whose whole robot disc is in view.
-    cam = CameraModel(CameraSettings(distortion=TABLE2_DISTORTION, image_width=740,
-                                     image_height=440, position_m=(1.75, 1.25)))
+    # the default camera (Table 2's full polynomial on its 740 x 500 field): 40 random poses
+    # anywhere the robot can be, the strongly distorted corners included
+    cam = CameraModel()
     rng = np.random.default_rng(2)
     renderer = TopDownRenderer(cam, settings=CLEAN)
-    poses = []
-    while len(poses) < 40:
-        p = np.array([rng.uniform(0.4, 3.1), rng.uniform(0.4, 2.1), rng.uniform(-3.1, 3.1)])
-        a = np.linspace(0, 2 * math.pi, 64)
-        rim = cam.project(np.column_stack([p[0] + 0.16 * np.cos(a), p[1] + 0.16 * np.sin(a),
-                                           np.full(64, 0.5)]))
-        if np.all(rim > 2) and np.all(rim[:, 0] < 737) and np.all(rim[:, 1] < 437):
-            poses.append(p)
-    poses = np.array(poses)
+    poses = np.column_stack([rng.uniform(0.1, 3.4, 40), rng.uniform(0.1, 2.4, 40),
+                             rng.uniform(-3.1, 3.1, 40)])
+    poses[:4, :2] = [[0.1, 0.1], [3.4, 0.1], [0.1, 2.4], [3.4, 2.4]]  # the four corners
     pos, _ = _errors(cam, renderer, poses)
     assert np.sqrt(np.mean(pos**2)) <= 0.01 and pos.max() < 0.002
     # undistorting only the pixel centroid is worse near the corners (measured up to 5 mm)
@@ -159,8 +160,8 @@ def test_clutter_and_implausible_blobs_are_rejected() -> None:
     # a long glare streak and a big round bright patch with a hole elsewhere do not fool it:
     # the streak fails the circularity test, the patch (3.6x the marker's area) the metric one
     cv2.rectangle(img, (100, 100), (400, 115), 250, -1)
-    cv2.circle(img, (200, 600), 40, 250, -1)
-    cv2.circle(img, (205, 600), 10, 30, -1)
+    cv2.circle(img, (150, 380), 26, 250, -1)  # (26/13.79)^2 = 3.6
+    cv2.circle(img, (153, 380), 7, 30, -1)
     assert detect(img) is not None and detect(img).candidates == 2
     fix = fix_from_image(img, cam)
     assert fix is not None
@@ -168,16 +169,16 @@ def test_clutter_and_implausible_blobs_are_rejected() -> None:
     # a blank pool: nothing
     assert fix_from_image(TopDownRenderer(cam, settings=CLEAN).render([-5.0, -5.0, 0.0]),
                           cam) is None
-    # a round blob of the wrong size on the marker plane (pixel limits widened to let it in)
-    big = _marker_image((500.0, 400.0), 40.0, (515.0, 400.0), 8.0)
+    # a round blob of the wrong size on the marker plane (within the pixel limits)
+    big = _marker_image((500.0, 300.0), 26.0, (510.0, 300.0), 5.0)
     assert detect(big) is not None
     assert fix_from_image(big, cam) is None
     # a marker cut by the image border
-    assert fix_from_image(_marker_image((10.0, 300.0), 21.0, None, 0.0), cam) is None
+    assert fix_from_image(_marker_image((6.0, 300.0), R_PX, None, 0.0), cam) is None
 
 
 def test_marker_without_hole_gives_position_only() -> None:
-    img = _marker_image((500.0, 300.0), 21.0, None, 0.0)
+    img = _marker_image((500.0, 300.0), R_PX, None, 0.0)
     fix = fix_from_image(img, _pinhole())
     assert fix is not None and fix.yaw is None
     assert fix.covariance[2, 2] == UNKNOWN_VARIANCE
@@ -186,10 +187,10 @@ def test_marker_without_hole_gives_position_only() -> None:
 def test_bad_images_are_refused() -> None:
     cam = CameraModel()
     with pytest.raises(ValueError, match="uint8"):
-        detect(np.zeros((768, 1024), np.float32))
+        detect(np.zeros(SIZE, np.float32))
     with pytest.raises(ValueError, match="shape"):
-        detect(np.zeros((768, 1024, 4), np.uint8))
-    with pytest.raises(ValueError, match="expects 1024x768"):
+        detect(np.zeros((*SIZE, 4), np.uint8))
+    with pytest.raises(ValueError, match="expects 740x500"):
         fix_from_image(np.zeros((480, 640), np.uint8), cam)
     bgr = cv2.cvtColor(TopDownRenderer(cam, settings=CLEAN).render([1.0, 1.0, 0.0]),
                        cv2.COLOR_GRAY2BGR)
@@ -215,7 +216,7 @@ def test_renderer_is_seeded_and_adds_the_configured_noise() -> None:
     a = TopDownRenderer(cam, settings=s, seed=11)
     b = TopDownRenderer(cam, settings=s, seed=11)
     fa, fb = a.render(pose), b.render(pose)
-    assert fa.dtype == np.uint8 and fa.shape == (768, 1024)
+    assert fa.dtype == np.uint8 and fa.shape == SIZE
     np.testing.assert_array_equal(fa, fb)
     assert not np.array_equal(a.render(pose), fa)  # the next frame gets other noise
     clean = a.render(pose, noise=False)
