@@ -86,7 +86,7 @@ POOL_DEPTH_M = 1.0  #: pool wall height above the floor [m]
 
 #: Paper Table 2 distortion in OpenCV order (k1, k2, p1, p2, k3).
 TABLE2_DISTORTION: tuple[float, ...] = (0.103, -1.330, 1.223e-4, -0.002, 3.596)
-#: Default: Table 2's tangential terms, radial terms zero (see the module docstring).
+#: Default: the whole of Table 2's distortion (see the module docstring).
 DEFAULT_DISTORTION: tuple[float, ...] = TABLE2_DISTORTION
 
 #: Declared camera parameters (flat ROS names).

@@ -24,13 +24,16 @@ hole's centroid, mapped the same way, relative to the disc's gives the yaw.
 
 Because the marker plane is parallel to the image plane, a pinhole camera images the disc as a
 circle whose centre is the image of the disc's centre; only the lens distortion bends it, and
-taking the centroid *after* undistortion removes that effect. Measured on noise-free renders:
-with the default (nearly distortion-free) camera the naive alternative (undistorting the pixel
-centroid) agrees to 0.02 mm; with Table 2's full polynomial on a 740 x 440 image it is off by up
-to 5 mm near the image corners -- half the 1 cm budget -- where the polygon centroid stays
-within 0.6 mm. Over the whole pool at the default settings the fix error is about 0.25 mm RMS
-(0.6 mm max) noise-free and 0.3 mm RMS with 10 grey levels of noise and 1 px blur: a binary
-contour's centroid is good to about 0.1 px, and 1 px is 3.8 mm on the marker plane.
+taking the centroid *after* undistortion removes that effect. Measured on renders of the
+default camera (Table 2's ``K`` and full polynomial, 740 x 500, marker plane 3.2 m below it):
+the naive alternative (undistorting the pixel centroid) is off by up to 5.3 mm near the pool's
+corners -- half the 1 cm budget -- where the polygon centroid stays within 1.2 mm. Over the
+reachable pool (marker centre 0.1 m or more from the walls) the fix error is about 0.4 mm RMS
+(1.2 mm max) noise-free and at the renderer's default noise (2 grey levels, 0.6 px blur), and
+0.7 mm RMS (1.6 mm max) with 10 grey levels and 1 px blur; the heading error is about 0.015 rad
+RMS (below 0.05 rad max noise-free, 0.065 rad with the strong noise). A binary contour's
+centroid is good to about 0.1 px, 1 px is 5.8 mm on the marker plane, and the hole's centre is
+6.9 px from the disc's.
 
 The covariance of the fix is ``diag(position_std_m^2, position_std_m^2, yaw_std_rad^2)``
 (``yaw`` variance :data:`UNKNOWN_VARIANCE` when no hole was found).

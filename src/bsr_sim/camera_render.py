@@ -21,8 +21,8 @@ of a disc is the region bounded by the image of its circle).
 
 Speed: the static scene is drawn (and blurred) once. Per frame only a patch around the robot is
 redrawn and blurred, then seeded Gaussian pixel noise is added as a random window of a noise
-field drawn once at construction (independent noise for every frame would cost about 15 ms at
-1024 x 768 with numpy; the shifted window gives a different pattern at the marker each frame).
+field drawn once at construction (independent noise for every frame would cost about 5 ms at
+740 x 500 with numpy; the shifted window gives a different pattern at the marker each frame).
 """
 
 from __future__ import annotations
