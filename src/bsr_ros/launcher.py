@@ -1,0 +1,300 @@
+"""``bsr-launch``: start the suite as separate node processes and report the run.
+
+``bsr-launch sim`` (also ``launch/sim.py``) starts the simulator, localization, trajectory
+publisher, controller and thruster driver as five processes on the caller's ROS environment
+(``ROS_DOMAIN_ID`` and the rest are inherited; discovery stays on localhost unless the caller
+set a range), waits until each is up, and supervises them: Ctrl-C or any node dying stops all
+of them, and a dead node is named with its exit status. In lockstep (default) every node runs on
+the simulator's ``/clock``. When the simulator finishes (``sim.duration_s``) the launcher prints
+the tracking metrics computed from ``sim/ground_truth`` against the reference, with
+``--json`` as one object with the keys of ``bsr-simulate --json``.
+
+Exit status: 0 on a completed run; 1 when a node died or the run diverged; 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bsr_model.config import ConfigError, load_ros_params
+from bsr_model.params import ModelParams
+from bsr_mpc.mpc import MpcSettings
+from bsr_mpc.trajectories import TRAJECTORY_NAMES, TrajectoryError, make_trajectory
+from bsr_sim.runner import CONTROLLERS, RunResult, format_table, metrics
+
+from .procs import ProcessDiedError, ProcessGroup
+
+__all__ = ["SIM_NODES", "default_config", "main"]
+
+#: (node name, module) of the simulated suite, in start order.
+SIM_NODES: tuple[tuple[str, str], ...] = (
+    ("thruster_driver", "bsr_thrusters.driver_node"),
+    ("controller", "bsr_mpc.controller_node"),
+    ("localization", "bsr_localization.localization_node"),
+    ("trajectory_publisher", "bsr_mpc.trajectory_node"),
+    ("simulator", "bsr_sim.sim_node"),
+)
+
+
+def default_config(name: str = "sim.yaml") -> Path:
+    """The repository's ``config/<name>``."""
+    return Path(__file__).resolve().parents[2] / "config" / name
+
+
+class _Monitor:
+    """An in-process rclpy node that records what the metrics need."""
+
+    def __init__(self, namespace: str = "/bsr") -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import WrenchStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+        from .qos import latched_qos
+
+        self._rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("launch_monitor", namespace=namespace,
+                                      context=self.context)
+        deep = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+        self.gt: dict[int, np.ndarray] = {}
+        self.wrench: dict[int, np.ndarray] = {}
+        self.ref_start_ns: int | None = None
+        self.status: dict[int, str] = {}
+        self.step_ms: dict[int, float] = {}
+        self.slack: dict[int, float] = {}
+        self.lock = threading.Lock()
+        n = self.node
+        n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep)
+        n.create_subscription(WrenchStamped, "cmd/wrench", self._on_wrench, deep)
+        n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
+                              latched_qos())
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(n)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._stop = False
+        self._thread.start()
+
+    @staticmethod
+    def _ns(stamp: Any) -> int:
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+    def _spin(self) -> None:
+        while not self._stop and self._rclpy.ok(context=self.context):
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def _on_gt(self, msg: Any) -> None:
+        from .convert import odometry_to_state
+
+        with self.lock:
+            self.gt[self._ns(msg.header.stamp)] = odometry_to_state(msg)
+
+    def _on_wrench(self, msg: Any) -> None:
+        with self.lock:
+            self.wrench[self._ns(msg.header.stamp)] = np.array(
+                [msg.wrench.force.x, msg.wrench.torque.z])
+
+    def _on_ref(self, msg: Any) -> None:
+        with self.lock:
+            self.ref_start_ns = self._ns(msg.header.stamp)
+
+    def _on_diag(self, msg: Any) -> None:
+        for st in msg.status:
+            if "controller" not in st.name:
+                continue
+            vals = {kv.key: kv.value for kv in st.values}
+            if "stamp_ns" not in vals:
+                continue
+            try:
+                k = int(vals["stamp_ns"])
+            except ValueError:
+                continue
+            with self.lock:
+                if "solver_status" in vals:
+                    self.status[k] = vals["solver_status"]
+                try:
+                    if "compute_ms" in vals:
+                        self.step_ms[k] = float(vals["compute_ms"])
+                    if "slack" in vals:
+                        self.slack[k] = float(vals["slack"])
+                except ValueError:
+                    pass
+
+    def close(self) -> None:
+        self._stop = True
+        self._thread.join(timeout=2.0)
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.context)
+
+
+def _run_result(mon: _Monitor, ref: Any, model: ModelParams, controller: str) -> RunResult:
+    with mon.lock:
+        if mon.ref_start_ns is None:
+            raise RuntimeError("no reference/trajectory was received")
+        start = mon.ref_start_ns
+        ks = sorted(k for k in mon.gt if 0 <= k - start < ref.duration * 1e9 - 1)
+        t = np.array([(k - start) * 1e-9 for k in ks])
+        x = np.array([mon.gt[k] for k in ks]) if ks else np.zeros((0, 5))
+        tau = np.array([mon.wrench.get(k, np.full(2, np.nan)) for k in ks]) \
+            if ks else np.zeros((0, 2))
+        status = [mon.status.get(k, "unknown") for k in ks]
+        step_s = np.array([mon.step_ms.get(k, 0.0) * 1e-3 for k in ks])
+        slack = np.array([mon.slack.get(k, 0.0) for k in ks])
+    if len(t):
+        xd, _ = ref.sample(t, model)
+        # unwrap the measured heading next to the reference's
+        x[:, 2] = xd[:, 2] + (x[:, 2] - xd[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        tau = np.where(np.isfinite(tau), tau, 0.0)
+    else:
+        xd = np.zeros((0, 5))
+    return RunResult(controller, ref.name, model.drag, t, x, xd, tau, status, step_s, slack,
+                     False, "", model)
+
+
+def _overrides_yaml(per_node: dict[str, dict[str, Any]]) -> str:
+    """A ROS parameter file with one ``/**/<node>`` section per node (flat dotted keys)."""
+    import yaml
+
+    doc = {f"/**/{n}": {"ros__parameters": dict(v)} for n, v in per_node.items()}
+    return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="bsr-launch", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    sim = sub.add_parser("sim", help="the whole suite in simulation")
+    sim.add_argument("--trajectory", default="pool_square", help=", ".join(TRAJECTORY_NAMES))
+    sim.add_argument("--speed", type=float, default=None)
+    sim.add_argument("--waypoints", default=None)
+    sim.add_argument("--controller", default="improved", choices=CONTROLLERS)
+    sim.add_argument("--drag", choices=("literal", "fossen"), default=None)
+    sim.add_argument("--realtime", action="store_true")
+    sim.add_argument("--duration", type=float, default=None)
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--record", default=None)
+    sim.add_argument("--config", default=None)
+    sim.add_argument("--json", action="store_true")
+    sim.add_argument("--log-dir", default=None, help="node logs (default: a temporary dir)")
+    return ap
+
+
+def launch_sim(args: argparse.Namespace) -> int:
+    """Run ``bsr-launch sim``; returns the exit status."""
+    cfg = Path(args.config) if args.config else default_config()
+    try:
+        flat = load_ros_params(cfg, "controller")
+        model = ModelParams.from_flat(flat, where=str(cfg))
+        if args.drag:
+            model = model.replace(drag=args.drag)
+        ref = make_trajectory(args.trajectory, speed=args.speed, waypoints=args.waypoints)
+        mpc = MpcSettings.from_flat(flat, where=str(cfg))
+        feas = ref.check_feasible(model, u_cap=mpc.u_cap)
+        if not feas.ok:
+            raise ConfigError(f"trajectory '{ref.name}' is infeasible: {feas.reason}")
+        if args.record:
+            raise ConfigError("--record is not available in this build yet")
+        if args.duration is not None and not 0 < args.duration <= 3600:
+            raise ConfigError(f"--duration must be in (0, 3600] s, got {args.duration}")
+        traj_flat = load_ros_params(cfg, "trajectory_publisher")
+    except (ConfigError, TrajectoryError, ValueError) as exc:
+        print(f"bsr-launch: {exc}", file=sys.stderr)
+        return 2
+    delay = float(traj_flat.get("trajectory.start_delay_s", 1.0))
+    duration = args.duration if args.duration is not None else ref.duration
+    lockstep = not args.realtime
+    shared: dict[str, Any] = {"use_sim_time": lockstep}
+    if args.drag:
+        shared["model.drag"] = args.drag
+    per_node: dict[str, dict[str, Any]] = {
+        "simulator": {"sim.mode": "lockstep" if lockstep else "realtime",
+                      "sim.seed": int(args.seed), "sim.duration_s": float(delay + duration),
+                      "sim.initial_state": [float(v) for v in ref.x0]},
+        "trajectory_publisher": {"trajectory.name": ref.name,
+                                 "trajectory.speed": float(args.speed or 0.2)},
+        "controller": {"controller.type": args.controller, "mpc.pool_walls": bool(ref.in_pool)},
+        "localization": {},
+        "thruster_driver": {},
+    }
+    if args.waypoints:
+        per_node["trajectory_publisher"]["trajectory.waypoints"] = str(
+            Path(args.waypoints).resolve())
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["PYTHONUNBUFFERED"] = "1"
+    log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="bsr-launch-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    # command-line choices as a second parameter file with node-specific sections: a
+    # "-p" override on the command line would lose against the "/**/<node>" sections of cfg
+    overrides = log_dir / "launch_overrides.yaml"
+    overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n, _ in SIM_NODES}))
+    mon = _Monitor()
+    group = ProcessGroup(log_dir, env=env)
+    failed: str | None = None
+    try:
+        for name, module in SIM_NODES:
+            group.start_node(name, module, params_files=[cfg, overrides])
+        for name, _ in SIM_NODES:
+            group.wait_ready(name, timeout=60.0)
+        if not args.json:
+            print(f"bsr-launch: {len(SIM_NODES)} nodes up ({'lockstep' if lockstep else 'realtime'}"
+                  f", logs in {log_dir})", file=sys.stderr)
+        wall_limit = time.monotonic() + 120.0 + (delay + duration) * (1.5 if lockstep else 1.2)
+        sim = group["simulator"]
+        while sim.returncode is None:
+            for name, rc in group.dead():
+                if name != "simulator":
+                    raise ProcessDiedError(name, rc, group[name].tail())
+            if time.monotonic() > wall_limit:
+                raise TimeoutError("the simulation did not finish in time")
+            time.sleep(0.1)
+        if sim.returncode != 0:
+            raise ProcessDiedError("simulator", sim.returncode, sim.tail())
+        time.sleep(0.5)  # let the monitor drain the last messages
+    except KeyboardInterrupt:
+        failed = "interrupted"
+    except (ProcessDiedError, TimeoutError) as exc:
+        failed = " ".join(str(exc).split())[:400]
+    finally:
+        group.stop_all()
+    try:
+        if failed:
+            print(f"bsr-launch: {failed}", file=sys.stderr)
+            return 1
+        run = _run_result(mon, ref, model, args.controller)
+        row = metrics(run)
+        if args.json:
+            print(json.dumps({"runs": [row]}))
+        else:
+            print(format_table([row]))
+        return 0
+    except RuntimeError as exc:
+        print(f"bsr-launch: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        mon.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    args = _parser().parse_args(argv)
+    if args.what == "sim":
+        return launch_sim(args)
+    return 2  # pragma: no cover - argparse enforces the choices
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
