@@ -215,7 +215,10 @@ def node_command(
     params_files : iterable of path
         ``--params-file`` arguments, in order (later files override earlier ones).
     params : mapping, optional
-        Single overrides ``-p name:=value`` (applied after the files).
+        Single overrides ``-p name:=value``. rcl files these under ``/**``, so they beat a
+        ``/**`` value of a params file but **not** a value in the node's own section
+        (``/**/<node>``, ``/<ns>/<node>``); to override one of those, pass a later params file
+        with the same section (later files win).
     namespace : str or None
         Node namespace (``-r __ns:=...``); ``None`` keeps the node's default.
     remaps : mapping, optional
