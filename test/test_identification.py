@@ -269,6 +269,26 @@ def test_identify_at_20hz_with_camera_noise(slow_record, pos_std, head_deg, seed
     assert res.excitation_ok
 
 
+def test_noise_handling_is_what_removes_the_bias(slow_record):
+    """Two design choices, measured against their alternative (5 mm, 0.5 deg, mean of four
+    noise draws): the errors-in-variables compensation removes the shrinkage of b1 with
+    short windows, and the heading projection avoids the |dp| bias of the paper's distance."""
+    t, X, tau = slow_record
+    draws = [_noisy(X, 0.005, math.radians(0.5), 50 + i) for i in range(4)]
+
+    def mean_err(name, **kw):
+        return float(np.mean([_rel_err(identify(t, *d, tau, **kw))[name] for d in draws]))
+
+    off = mean_err("b1", window_s=1.0, noise_compensation="off")
+    on = mean_err("b1", window_s=1.0)
+    print(f"b1 error, W = 1 s: uncompensated {100 * off:.1f} %, compensated {100 * on:.1f} %")
+    assert off < -0.06 and abs(on) < 0.03
+    dist = mean_err("b2", surge_speed="distance")
+    proj = mean_err("b2")
+    print(f"b2 error: |dp| signed {100 * dist:.1f} %, projection {100 * proj:.2f} %")
+    assert dist < -0.15 and abs(proj) < 0.01
+
+
 def test_identify_tracks_a_changed_model_with_forgetting():
     """Online use: the surge damping doubles halfway; with a per-sample forgetting factor
     of 0.995 (memory 10 s at 20 Hz) the final estimate is the new model's."""

@@ -16,10 +16,11 @@ positions into regressors, and why, is what decides the accuracy:
    ``k+1`` the heading-signed displacement ``dp . [cos, sin](theta_mid)`` (``theta_mid`` the
    mean of the two unwrapped headings) is the distance travelled, with the sign of the
    heading. It is used instead of ``|dp|``: for a robot without sway they agree, but under
-   camera noise ``E|dp|`` exceeds ``|E dp|`` (a +10 % bias at 0.3 m/s, 5 mm noise and 20 Hz),
-   while the projection is unbiased. The chord is scaled to the arc of a constant turn
-   (``(dtheta/2) / sin(dtheta/2)``). Divided by the sample interval this is the exact *mean*
-   speed over the interval, so it belongs to the interval's midpoint, not to either sample.
+   camera noise ``E|dp|`` exceeds ``|E dp|`` (+11 % at 0.3 m/s, 5 mm noise and 20 Hz; in
+   the tests it makes b2 22 % too small), while the projection is unbiased. The chord is
+   scaled to the arc of a constant turn (``(dtheta/2) / sin(dtheta/2)``). Divided by the
+   sample interval this is the exact *mean* speed over the interval, so it belongs to the
+   interval's midpoint, not to either sample.
    The yaw rate is the unwrapped heading difference over the interval, likewise a mean.
    Accelerations are differences of consecutive interval means and belong to the sample in
    between.
@@ -29,7 +30,7 @@ positions into regressors, and why, is what decides the accuracy:
    and the yaw transient ``a1/a2 = 17 ms`` is shorter than the 50 ms sample, so the rate
    inside an interval is far from linear and no alignment of samples makes the pointwise
    equation hold; (b) the second difference of positions amplifies camera noise by
-   ``1/dt^2`` (5 mm gives about 4 m/s^2 of noise on du/dt). Instead each regression row is
+   ``1/dt^2`` (5 mm gives about 5 m/s^2 of noise on du/dt). Instead each regression row is
    the equation averaged over a window ``[c, c+W]`` with a smooth weight ``g`` (``sin^4``,
    normalised to unit area; ``g``, ``g'``, ``g''``, ``g'''`` vanish at both ends)::
 
@@ -42,7 +43,7 @@ positions into regressors, and why, is what decides the accuracy:
    that the filter's derivatives are exact instead of differenced. The integrals are
    trapezoid sums over the samples; since ``theta`` and ``S`` are C^1 (the ZOH steps make
    only dr/dt jump) and the integrand's first derivative vanishes at the window ends, the
-   trapezoid error cancels to O(dt^4) -- no sub-sample alignment is needed. The force side
+   O(dt^2) term of the trapezoid error cancels -- no sub-sample alignment is needed. The force side
    is exact for ZOH thrust: ``<F>_g = sum_k F_k (G(t_k+1) - G(t_k))`` with ``G`` the kernel's
    antiderivative, so each thrust sample goes with exactly the time it was applied. With W
    a few tens of samples the window also averages the noise.
@@ -54,10 +55,10 @@ positions into regressors, and why, is what decides the accuracy:
    (``s^2 erf(v_s / (sqrt(2) s))``) is subtracted, with ``s`` from the measurement noise.
 
 4. **Errors in the regressors.** The force is known exactly, the regressors carry the
-   camera noise, so plain least squares shrinks the estimates (b1 by -15 % at 20 Hz, 3 mm,
-   W = 1 s). The noise part of every row is linear in the position (heading) noise, so its
-   covariance ``Sigma_j`` is known from the kernel weights and the noise variance. The
-   bias-compensated estimate (BCLS, Sagara & Wada 1977) is
+   camera noise, so plain least squares shrinks the estimates (b1 by -12 % at 20 Hz, 5 mm,
+   W = 1 s; -1 % with the compensation below). The noise part of every row is linear in
+   the position (heading) noise, so its covariance ``Sigma_j`` is known from the kernel
+   weights and the noise variance. The bias-compensated estimate (BCLS, Sagara & Wada 1977) is
    ``Theta = (P^-1 - sum Sigma_j)^-1 P^-1 Theta_RLS = (I - P sum Sigma_j)^-1 Theta_RLS``,
    applied after every RLS update (the online estimate) and at the end. The noise standard
    deviation is estimated from the data (robust MAD of third divided differences, which
@@ -84,7 +85,8 @@ positions into regressors, and why, is what decides the accuracy:
 
 At 20 Hz the yaw terms a1 and a3 are hard to see: the a1 r' term is a few percent of the
 moment for slow excitation (the transient is over within one sample) and a3 r|r| is about
-0.2 % of the drag at 0.7 rad/s. Expect them to come out flagged, with honest uncertainty.
+0.2 % of the drag at 0.7 rad/s. With 2-5 mm and 0.2-0.5 deg of noise a1 comes out with a
+5-10 % uncertainty and a3 flagged (uncertainty beyond 100 %), both with honest error bars.
 b1, b2, b3 and a2 are identifiable from slow, rich excitation: surge thrust changing over
 seconds (|Fu| below the literal drag peak of 1.2 N in steady state, so |u| < 0.5 m/s) and
 yaw-rate levels that vary slowly. Sampling the yaw transient itself (about 1 kHz) makes all
