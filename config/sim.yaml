@@ -89,6 +89,8 @@
       start_timeout_s: 60.0
       # lockstep: while waiting at start, republish the t_0 measurements this often (wall clock) so late subscribers get them [s] (default 0.5; range [0.01, 60.0])
       start_republish_s: 0.5
+      # lockstep: do not start stepping before sim/ground_truth has this many subscribers (a launcher's monitor, a recorder), so they miss nothing (default 0; range [0, 100])
+      start_observers: 0
       # sim time after which the node publishes a final diagnostic and exits 0 [s]; 0 runs until stopped (default 0.0; range [0.0, 10000000.0])
       duration_s: 0.0
       # realtime: a thruster command older than this (steady clock) is replaced by zero thrust [s] (default 0.25; range [0.001, 3600.0])

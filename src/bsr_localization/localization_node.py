@@ -77,6 +77,8 @@ __all__ = ["LOCALIZATION_NODE_PARAMS", "NODE_NAME", "LocalizationNode",
 
 NODE_NAME = "localization"
 _IMU_BUFFER = 2000
+#: In sim-time (lockstep) mode an image waits at least this long for its IMU reading [s].
+_LOCKSTEP_IMU_WAIT_S = 1.0
 #: An image waits for its IMU reading only if a reading arrived within this wall time [s].
 _IMU_ALIVE_S = 0.5
 
@@ -196,7 +198,7 @@ class LocalizationNode(Node):
         self.ekf = PoseEKF(self.filter_settings, ModelParams.from_flat(values))
 
         self._pub_fix = self.create_publisher(PoseWithCovarianceStamped,
-                                              "localization/camera_fix", sensor_qos())
+                                              "localization/camera_fix", sensor_qos(200))
         self._pub_odom = self.create_publisher(Odometry, "odom", sensor_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos())
@@ -226,8 +228,13 @@ class LocalizationNode(Node):
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._wait_timer = None
+        self._lockstep = bool(self.get_parameter("use_sim_time").value)
         if s.imu_wait_s > 0:
-            self._wait_timer = self.create_timer(s.imu_wait_s, self._on_wait_expired,
+            # in lockstep (sim time) the IMU reading of an image's stamp is certain to come and
+            # the simulator waits for the answer anyway, so wait long enough that the fusion
+            # never depends on the machine's load: runs stay deterministic
+            wait = max(s.imu_wait_s, _LOCKSTEP_IMU_WAIT_S) if self._lockstep else s.imu_wait_s
+            self._wait_timer = self.create_timer(wait, self._on_wait_expired,
                                                  clock=steady, autostart=False)
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics, clock=steady)
         self.get_logger().info(
@@ -292,9 +299,10 @@ class LocalizationNode(Node):
         ns = stamp_to_ns(msg.header.stamp)
         if self._pending is not None:  # a newer frame: do not hold the older one any longer
             self._process_pending()
-        if (self._wait_timer is not None and self._imu_latest_ns is not None
-                and self._imu_latest_ns < ns
-                and time.monotonic() - self._imu_wall < _IMU_ALIVE_S):
+        imu_missing = self._imu_latest_ns is None or self._imu_latest_ns < ns
+        if self._wait_timer is not None and imu_missing and (
+                self._lockstep or (self._imu_latest_ns is not None
+                                   and time.monotonic() - self._imu_wall < _IMU_ALIVE_S)):
             self._pending = (msg, time.monotonic())
             self._wait_timer.reset()
             return

@@ -171,10 +171,10 @@ class ControllerNode(Node):
         self._max_compute_s = 0.0
         self._last_fault = ""
 
-        self._pub_wrench = self.create_publisher(WrenchStamped, "cmd/wrench", command_qos())
+        self._pub_wrench = self.create_publisher(WrenchStamped, "cmd/wrench", command_qos(50))
         self._pub_pred = self.create_publisher(Path, "controller/predicted_path", sensor_qos(1))
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
-                                               diagnostics_qos())
+                                               diagnostics_qos(200))
         self.create_subscription(MultiDOFJointTrajectory, "reference/trajectory",
                                  self._on_reference, latched_qos())
         self.create_subscription(Odometry, "odom", self._on_odom, sensor_qos())

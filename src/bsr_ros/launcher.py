@@ -30,7 +30,7 @@ from bsr_model.config import ConfigError, load_ros_params
 from bsr_model.params import ModelParams
 from bsr_mpc.mpc import MpcSettings
 from bsr_mpc.trajectories import TRAJECTORY_NAMES, TrajectoryError, make_trajectory
-from bsr_sim.runner import CONTROLLERS, RunResult, format_table, metrics
+from bsr_sim.runner import CONTROLLERS, RunResult, format_table, metrics, write_outputs
 
 from .procs import ProcessDiedError, ProcessGroup
 
@@ -83,6 +83,11 @@ class _Monitor:
         n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
                               latched_qos())
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep)
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+
+        self.fix: dict[int, np.ndarray] = {}
+        n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
+                              deep)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -104,9 +109,25 @@ class _Monitor:
             self.gt[self._ns(msg.header.stamp)] = odometry_to_state(msg)
 
     def _on_wrench(self, msg: Any) -> None:
+        with self.lock:  # the first wrench of a stamp is the answer; later ones are repeats
+            self.wrench.setdefault(self._ns(msg.header.stamp), np.array(
+                [msg.wrench.force.x, msg.wrench.torque.z]))
+
+    def _on_fix(self, msg: Any) -> None:
         with self.lock:
-            self.wrench[self._ns(msg.header.stamp)] = np.array(
-                [msg.wrench.force.x, msg.wrench.torque.z])
+            p = msg.pose.pose.position
+            self.fix[self._ns(msg.header.stamp)] = np.array([p.x, p.y])
+
+    def camera_fix_stats(self) -> dict[str, Any]:
+        """RMS of the camera fixes against the ground truth at the same stamps [m]."""
+        with self.lock:
+            ks = [k for k in self.fix if k in self.gt]
+            n_img = len(self.gt)
+            if not ks:
+                return {"count": 0, "rms_m": None, "max_m": None, "rate": 0.0}
+            err = np.array([np.hypot(*(self.fix[k] - self.gt[k][:2])) for k in ks])
+        return {"count": len(ks), "rms_m": float(np.sqrt(np.mean(err**2))),
+                "max_m": float(err.max()), "rate": len(ks) / max(n_img, 1)}
 
     def _on_ref(self, msg: Any) -> None:
         with self.lock:
@@ -134,6 +155,17 @@ class _Monitor:
                 except ValueError:
                     pass
 
+    def wait_for_publishers(self, topics: tuple[str, ...], timeout: float) -> None:
+        """Wait (bounded) until every topic has a publisher this monitor has discovered."""
+        ns = self.node.get_namespace().rstrip("/")
+        deadline = time.monotonic() + timeout
+        for topic in topics:
+            full = topic if topic.startswith("/") else f"{ns}/{topic}"
+            while self.node.count_publishers(full) < 1:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"no publisher of '{full}' appeared within {timeout} s")
+                time.sleep(0.02)
+
     def close(self) -> None:
         self._stop = True
         self._thread.join(timeout=2.0)
@@ -141,12 +173,14 @@ class _Monitor:
         self._rclpy.try_shutdown(context=self.context)
 
 
-def _run_result(mon: _Monitor, ref: Any, model: ModelParams, controller: str) -> RunResult:
+def _run_result(mon: _Monitor, ref: Any, model: ModelParams, controller: str,
+                duration: float) -> RunResult:
     with mon.lock:
         if mon.ref_start_ns is None:
             raise RuntimeError("no reference/trajectory was received")
         start = mon.ref_start_ns
-        ks = sorted(k for k in mon.gt if 0 <= k - start < ref.duration * 1e9 - 1)
+        end_ns = round(duration * 1e9)
+        ks = sorted(k for k in mon.gt if 0 <= k - start < end_ns)
         t = np.array([(k - start) * 1e-9 for k in ks])
         x = np.array([mon.gt[k] for k in ks]) if ks else np.zeros((0, 5))
         tau = np.array([mon.wrench.get(k, np.full(2, np.nan)) for k in ks]) \
@@ -189,6 +223,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--config", default=None)
     sim.add_argument("--json", action="store_true")
     sim.add_argument("--log-dir", default=None, help="node logs (default: a temporary dir)")
+    sim.add_argument("--out", default=None, help="directory for the time series CSV and figures")
     return ap
 
 
@@ -221,6 +256,7 @@ def launch_sim(args: argparse.Namespace) -> int:
         shared["model.drag"] = args.drag
     per_node: dict[str, dict[str, Any]] = {
         "simulator": {"sim.mode": "lockstep" if lockstep else "realtime",
+                      "sim.start_observers": 1 if lockstep else 0,
                       "sim.seed": int(args.seed), "sim.duration_s": float(delay + duration),
                       "sim.initial_state": [float(v) for v in ref.x0]},
         "trajectory_publisher": {"trajectory.name": ref.name,
@@ -245,10 +281,17 @@ def launch_sim(args: argparse.Namespace) -> int:
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
     try:
-        for name, module in SIM_NODES:
+        # the simulator starts last, once the monitor is matched with the other nodes, and it
+        # steps only once the monitor is matched with it too (sim.start_observers)
+        for name, module in SIM_NODES[:-1]:
             group.start_node(name, module, params_files=[cfg, overrides])
-        for name, _ in SIM_NODES:
+        for name, _ in SIM_NODES[:-1]:
             group.wait_ready(name, timeout=60.0)
+        mon.wait_for_publishers(("cmd/wrench", "localization/camera_fix",
+                                 "reference/trajectory"), timeout=30.0)
+        name, module = SIM_NODES[-1]
+        group.start_node(name, module, params_files=[cfg, overrides])
+        group.wait_ready(name, timeout=60.0)
         if not args.json:
             print(f"bsr-launch: {len(SIM_NODES)} nodes up ({'lockstep' if lockstep else 'realtime'}"
                   f", logs in {log_dir})", file=sys.stderr)
@@ -274,8 +317,11 @@ def launch_sim(args: argparse.Namespace) -> int:
         if failed:
             print(f"bsr-launch: {failed}", file=sys.stderr)
             return 1
-        run = _run_result(mon, ref, model, args.controller)
+        run = _run_result(mon, ref, model, args.controller, duration)
         row = metrics(run)
+        row["camera_fix"] = mon.camera_fix_stats()
+        if args.out:
+            write_outputs(run, Path(args.out))
         if args.json:
             print(json.dumps({"runs": [row]}))
         else:

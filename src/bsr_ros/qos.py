@@ -62,6 +62,6 @@ def clock_qos() -> QoSProfile:
     return _profile(1, transient_local=False)
 
 
-def diagnostics_qos() -> QoSProfile:
-    """Reliable, volatile, keep-last 10: ``/diagnostics``."""
-    return _profile(10, transient_local=False)
+def diagnostics_qos(depth: int = 10) -> QoSProfile:
+    """Reliable, volatile, keep-last ``depth`` (default 10): ``/diagnostics``."""
+    return _profile(depth, transient_local=False)

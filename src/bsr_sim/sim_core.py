@@ -140,6 +140,9 @@ SIM_NODE_PARAMS: tuple[Param, ...] = (
     Param("sim.start_republish_s", 0.5, "lockstep: while waiting at start, republish the t_0 "
           "measurements this often (wall clock) so late subscribers get them [s]",
           lo=0.01, hi=60.0),
+    Param("sim.start_observers", 0, "lockstep: do not start stepping before sim/ground_truth "
+          "has this many subscribers (a launcher's monitor, a recorder), so they miss nothing",
+          kind="int", lo=0, hi=100),
     Param("sim.duration_s", 0.0, "sim time after which the node publishes a final diagnostic "
           "and exits 0 [s]; 0 runs until stopped", lo=0.0, hi=1e7),
     Param("sim.command_timeout_s", 0.25, "realtime: a thruster command older than this "
@@ -157,6 +160,7 @@ _NODE_KEYS = {
     "sim.lockstep_timeout_s": "lockstep_timeout_s",
     "sim.start_timeout_s": "start_timeout_s",
     "sim.start_republish_s": "start_republish_s",
+    "sim.start_observers": "start_observers",
     "sim.duration_s": "duration_s",
     "sim.command_timeout_s": "command_timeout_s",
     "sim.diagnostics_period_s": "diagnostics_period_s",
@@ -274,6 +278,8 @@ class SimNodeSettings:
         Wall wait at start for the first answered command [s].
     start_republish_s : float
         Wall period of republishing the t_0 measurements while waiting at start [s].
+    start_observers : int
+        Subscribers of ``sim/ground_truth`` needed before the first step.
     duration_s : float
         Sim time to run [s]; 0 = until stopped.
     command_timeout_s : float
@@ -290,6 +296,7 @@ class SimNodeSettings:
     lockstep_timeout_s: float = 1.0
     start_timeout_s: float = 60.0
     start_republish_s: float = 0.5
+    start_observers: int = 0
     duration_s: float = 0.0
     command_timeout_s: float = 0.25
     diagnostics_period_s: float = 1.0

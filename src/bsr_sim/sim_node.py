@@ -108,6 +108,7 @@ class CameraSeam:
         self.available = False
         self.reason = ""
         self._renderer: Any = None
+        self._last: tuple[int, Any] | None = None  # (stamp ns, image message) last published
         try:
             from bsr_localization import camera as cam_mod
             from bsr_localization import detection as det_mod
@@ -141,7 +142,17 @@ class CameraSeam:
         return [self._pub_image, self._pub_info] if self._renderer is not None else []
 
     def publish(self, stamp: Any, state: np.ndarray) -> None:
-        """Render ``state`` (its pose ``[x, y, theta]``) and publish image and info."""
+        """Render ``state`` (its pose ``[x, y, theta]``) and publish image and info.
+
+        The same stamp again (the t_0 measurements republished while the graph starts)
+        republishes the same frame: rendering draws pixel noise, and drawing it a
+        wall-time-dependent number of times would make lockstep runs differ.
+        """
+        key = stamp_to_ns(stamp)
+        if self._last is not None and self._last[0] == key:
+            self._pub_info.publish(self._info)
+            self._pub_image.publish(self._last[1])
+            return
         img = self._renderer.render(state[:3])
         msg = Image()
         msg.header.stamp = stamp
@@ -154,6 +165,7 @@ class CameraSeam:
         self._info.header.stamp = stamp
         self._pub_info.publish(self._info)
         self._pub_image.publish(msg)
+        self._last = (key, msg)
 
 
 class SimNode(Node):
@@ -186,7 +198,7 @@ class SimNode(Node):
             self.get_logger().warning(f"no camera topics: {self._camera.reason}")
 
         self._pub_imu = self.create_publisher(Imu, "imu/data", sensor_qos())
-        self._pub_gt = self.create_publisher(Odometry, "sim/ground_truth", sensor_qos())
+        self._pub_gt = self.create_publisher(Odometry, "sim/ground_truth", sensor_qos(200))
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos())
         self._pub_clock = (self.create_publisher(ClockMsg, "/clock", clock_qos())
@@ -347,6 +359,8 @@ class SimNode(Node):
         if self._finished or self._error:
             return
         if not self._started:
+            if self._pub_gt.get_subscription_count() < self.run_settings.start_observers:
+                return  # an observer is still discovering us; t_0 is republished meanwhile
             self._started = True
             self._start_timer.cancel()
             self.get_logger().info(

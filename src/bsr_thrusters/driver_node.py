@@ -18,7 +18,9 @@ Neutral (every thrust 0, every pulse neutral)
     * when the last valid wrench is older than ``driver.cmd_timeout_s`` on the **steady** clock
       (checked every ``driver.watchdog_period_s`` by a steady-clock timer, so a frozen
       ``/clock`` cannot keep a thruster running): a neutral command is published once, stamped
-      with the latest known time (the later of the last wrench stamp and the node clock).
+      with the last wrench's stamp. That stamp has been answered already, so in lockstep the
+      simulator cannot take the neutral command for the answer to newer measurements (a wall
+      hiccup must not change a deterministic run); in real time every command applies at once.
 
     The reason is the diagnostics' message (level WARN while neutral after a fault).
 
@@ -231,10 +233,10 @@ class DriverNode(Node):
         self._publish_diagnostics()
 
     def _latest_stamp(self) -> Any:
-        now_ns = self.get_clock().now().nanoseconds
-        if self._last_stamp_ns is not None and self._last_stamp_ns > now_ns:
-            now_ns = self._last_stamp_ns
-        return to_stamp(int(now_ns))
+        """The last wrench's stamp (the node clock's time if there was none)."""
+        if self._last_stamp_ns is not None:
+            return to_stamp(int(self._last_stamp_ns))
+        return to_stamp(int(self.get_clock().now().nanoseconds))
 
     # ------------------------------------------------------------------ callbacks
     def _on_wrench(self, msg: WrenchStamped) -> None:
