@@ -19,7 +19,7 @@ $(STAMP): $(PY) pyproject.toml
 venv: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/bsr-simulate --trajectory pool_square --controller improved
+	$(VENV)/bin/bsr-launch sim --trajectory pool_square --controller improved
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check src test bench launch
@@ -27,6 +27,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/mpc_step.py
+	$(PY) bench/graph.py
 
 clean:
 	rm -rf $(VENV)

@@ -32,7 +32,7 @@ from bsr_mpc.mpc import MpcSettings
 from bsr_mpc.trajectories import TRAJECTORY_NAMES, TrajectoryError, make_trajectory
 from bsr_sim.runner import CONTROLLERS, RunResult, format_table, metrics, write_outputs
 
-from .procs import ProcessDiedError, ProcessGroup
+from .procs import ProcessDiedError, ProcessGroup, single_thread_math_env
 
 __all__ = ["SIM_NODES", "default_config", "main"]
 
@@ -86,6 +86,11 @@ class _Monitor:
         from geometry_msgs.msg import PoseWithCovarianceStamped
 
         self.fix: dict[int, np.ndarray] = {}
+        self.gt_wall: dict[int, float] = {}
+        self.cmd_rx_ns: dict[int, int] = {}
+        from sensor_msgs.msg import JointState
+
+        n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep)
         n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
                               deep)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
@@ -106,12 +111,41 @@ class _Monitor:
         from .convert import odometry_to_state
 
         with self.lock:
-            self.gt[self._ns(msg.header.stamp)] = odometry_to_state(msg)
+            k = self._ns(msg.header.stamp)
+            self.gt[k] = odometry_to_state(msg)
+            self.gt_wall.setdefault(k, time.monotonic())
 
     def _on_wrench(self, msg: Any) -> None:
         with self.lock:  # the first wrench of a stamp is the answer; later ones are repeats
             self.wrench.setdefault(self._ns(msg.header.stamp), np.array(
                 [msg.wrench.force.x, msg.wrench.torque.z]))
+
+    def _on_cmd(self, msg: Any) -> None:
+        now = time.time_ns()
+        with self.lock:
+            self.cmd_rx_ns.setdefault(self._ns(msg.header.stamp), now)
+
+    def timing_stats(self, realtime: bool, period_s: float) -> dict[str, Any]:
+        """Sim seconds per wall second; in real time also the latency from a measurement's
+        stamp (camera image, IMU and ground truth share it) to the receipt of the thruster
+        command carrying that stamp [ms], and the cycles whose command never came or came
+        after the next measurement (missed)."""
+        with self.lock:
+            ks = sorted(self.gt_wall)
+            out: dict[str, Any] = {"sim_per_wall": None}
+            if len(ks) >= 2:
+                wall = self.gt_wall[ks[-1]] - self.gt_wall[ks[0]]
+                out["sim_per_wall"] = (ks[-1] - ks[0]) * 1e-9 / wall if wall > 0 else None
+            if realtime and ks:
+                lat = np.array([(self.cmd_rx_ns[k] - k) * 1e-6 for k in ks if k in self.cmd_rx_ns])
+                missed = sum(1 for k in ks[:-1] if k not in self.cmd_rx_ns
+                             or self.cmd_rx_ns[k] - k > period_s * 1e9)
+                out["latency_ms"] = ({"median": float(np.median(lat)),
+                                      "p99": float(np.percentile(lat, 99)),
+                                      "max": float(lat.max())} if lat.size else None)
+                out["missed_cycles"] = int(missed)
+                out["cycles"] = len(ks) - 1
+        return out
 
     def _on_fix(self, msg: Any) -> None:
         with self.lock:
@@ -154,6 +188,13 @@ class _Monitor:
                         self.slack[k] = float(vals["slack"])
                 except ValueError:
                     pass
+
+    def reached(self, t_rel_s: float) -> bool:
+        """True once a ground-truth sample at ``t_rel_s`` after the reference start came."""
+        with self.lock:
+            if self.ref_start_ns is None or not self.gt:
+                return False
+            return max(self.gt) - self.ref_start_ns >= t_rel_s * 1e9
 
     def wait_for_publishers(self, topics: tuple[str, ...], timeout: float) -> None:
         """Wait (bounded) until every topic has a publisher this monitor has discovered."""
@@ -257,7 +298,11 @@ def launch_sim(args: argparse.Namespace) -> int:
     per_node: dict[str, dict[str, Any]] = {
         "simulator": {"sim.mode": "lockstep" if lockstep else "realtime",
                       "sim.start_observers": 1 if lockstep else 0,
-                      "sim.seed": int(args.seed), "sim.duration_s": float(delay + duration),
+                      "sim.seed": int(args.seed),
+                      # lockstep: sim time is the reference's time base, so the simulator
+                      # knows when to stop; real time: the launcher stops the run once the
+                      # reference (started after the simulator) is over
+                      "sim.duration_s": float(delay + duration) if lockstep else 0.0,
                       "sim.initial_state": [float(v) for v in ref.x0]},
         "trajectory_publisher": {"trajectory.name": ref.name,
                                  "trajectory.speed": float(args.speed or 0.2)},
@@ -270,6 +315,7 @@ def launch_sim(args: argparse.Namespace) -> int:
             Path(args.waypoints).resolve())
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.update(single_thread_math_env())
     env["PYTHONUNBUFFERED"] = "1"
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="bsr-launch-"))
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -281,15 +327,21 @@ def launch_sim(args: argparse.Namespace) -> int:
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
     try:
-        # the simulator starts last, once the monitor is matched with the other nodes, and it
-        # steps only once the monitor is matched with it too (sim.start_observers)
-        for name, module in SIM_NODES[:-1]:
+        # Lockstep: the simulator starts last, once the monitor is matched with the other
+        # nodes, and it steps only once the monitor is matched with it too
+        # (sim.start_observers); the reference is timed on its /clock from t = 0.
+        # Real time: the trajectory publisher starts last, so that the reference (timed on the
+        # wall clock from the publisher's start) begins once the robot is being simulated.
+        order = list(SIM_NODES) if lockstep else [n for n in SIM_NODES
+                                                  if n[0] != "trajectory_publisher"] + [
+            n for n in SIM_NODES if n[0] == "trajectory_publisher"]
+        for name, module in order[:-1]:
             group.start_node(name, module, params_files=[cfg, overrides])
-        for name, _ in SIM_NODES[:-1]:
+        for name, _ in order[:-1]:
             group.wait_ready(name, timeout=60.0)
-        mon.wait_for_publishers(("cmd/wrench", "localization/camera_fix",
-                                 "reference/trajectory"), timeout=30.0)
-        name, module = SIM_NODES[-1]
+        wanted = ("cmd/wrench", "localization/camera_fix", "reference/trajectory")
+        mon.wait_for_publishers(wanted if lockstep else wanted[:2], timeout=30.0)
+        name, module = order[-1]
         group.start_node(name, module, params_files=[cfg, overrides])
         group.wait_ready(name, timeout=60.0)
         if not args.json:
@@ -303,8 +355,10 @@ def launch_sim(args: argparse.Namespace) -> int:
                     raise ProcessDiedError(name, rc, group[name].tail())
             if time.monotonic() > wall_limit:
                 raise TimeoutError("the simulation did not finish in time")
+            if not lockstep and mon.reached(duration + 0.1):
+                break
             time.sleep(0.1)
-        if sim.returncode != 0:
+        if sim.returncode not in (None, 0):
             raise ProcessDiedError("simulator", sim.returncode, sim.tail())
         time.sleep(0.5)  # let the monitor drain the last messages
     except KeyboardInterrupt:
@@ -320,6 +374,7 @@ def launch_sim(args: argparse.Namespace) -> int:
         run = _run_result(mon, ref, model, args.controller, duration)
         row = metrics(run)
         row["camera_fix"] = mon.camera_fix_stats()
+        row["timing"] = mon.timing_stats(not lockstep, model.T)
         if args.out:
             write_outputs(run, Path(args.out))
         if args.json:

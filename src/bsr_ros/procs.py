@@ -93,7 +93,22 @@ def ros_env(domain_id: int, base: Mapping[str, str] | None = None) -> dict[str, 
     env.pop("ROS_LOCALHOST_ONLY", None)
     env.pop("ROS_STATIC_PEERS", None)
     env["PYTHONUNBUFFERED"] = "1"
+    env.update(single_thread_math_env())
     return env
+
+
+def single_thread_math_env() -> dict[str, str]:
+    """One BLAS/OpenMP thread per node process.
+
+    The nodes' linear algebra is on 5x5 to 30x30 matrices, where BLAS threads only add
+    latency, and idle OpenBLAS threads spin: with several node processes on the robot's or a
+    2-core machine's cores, that spinning alone takes a core (measured: the localization node
+    went from ~100 % to ~10 % CPU in real time). Values the caller set are kept.
+    """
+    out = {}
+    for key in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        out[key] = os.environ.get(key, "1")
+    return out
 
 
 class DomainLease:

@@ -45,7 +45,7 @@ every later step raises again.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -470,6 +470,29 @@ class Simulator:
         self.saturations += int(np.count_nonzero(clipped != t))
         self._step(g.wrench(clipped), clipped)
 
+    def make_step_segments(self, segments: Sequence[tuple[float, ArrayLike]]) -> None:
+        """One sample in which the thrusts change: ``segments`` = ``[(fraction, thrusts_n),
+        ...]``, fractions of T in time order summing to 1 (a command that arrives within the
+        sample acts from its arrival on, as on the real robot). Raises as :meth:`make_step`.
+        """
+        g = self.geometry
+        pieces = []
+        total = 0.0
+        for frac, th in segments:
+            t = np.asarray(th, dtype=float)
+            if t.shape != (g.n,) or not np.all(np.isfinite(t)):
+                raise ValueError(f"thrusts must be {g.n} finite numbers, got {th!r}")
+            if not (math.isfinite(frac) and frac >= 0.0):
+                raise ValueError(f"segment fractions must be >= 0, got {frac!r}")
+            clipped = np.clip(t, g.t_min, g.t_max)
+            self.saturations += int(np.count_nonzero(clipped != t))
+            total += frac
+            if frac > 0.0:
+                pieces.append((frac, g.wrench(clipped), clipped))
+        if not pieces or abs(total - 1.0) > 1e-9:
+            raise ValueError(f"segment fractions must sum to 1, got {total}")
+        self._step_pieces(pieces)
+
     def make_step_wrench(self, tau: ArrayLike) -> None:
         """Hold the wrench ``tau = [Fu N, Fr N*m]`` over one sample, bypassing the thrusters
         (for offline runs without allocation; ``ground_truth().thrusts_n`` is then NaN).
@@ -480,14 +503,28 @@ class Simulator:
         self._step(w, np.full(self.geometry.n, np.nan))
 
     def _step(self, tau: NDArray, thrusts: NDArray) -> None:
+        self._step_pieces([(1.0, tau, thrusts)])
+
+    def _step_pieces(self, pieces: list[tuple[float, NDArray, NDArray]]) -> None:
         if self._diverged is not None:
             raise ModelDivergence(f"simulator stopped: {self._diverged}")
         T, s = self.T, self.settings
         t_next = (self._k + 1) * T
-        wave = self.wave(self._k * T + 0.5 * T)
         current = self._current
+        tau, thrusts = pieces[-1][1], pieces[-1][2]
         try:
-            x1 = rk4_step(self._x, tau + wave, T, self.model, s.substeps)
+            if len(pieces) == 1:
+                wave = self.wave(self._k * T + 0.5 * T)
+                x1 = rk4_step(self._x, tau + wave, T, self.model, s.substeps)
+            else:
+                x1 = np.array(self._x, dtype=float)
+                t0 = self._k * T
+                for frac, tau_i, _ in pieces:
+                    dt = frac * T
+                    wave = self.wave(t0 + 0.5 * dt)
+                    x1 = rk4_step(x1, tau_i + wave, dt, self.model,
+                                  max(1, math.ceil(s.substeps * frac)))
+                    t0 += dt
             x1[0] += current[0] * T
             x1[1] += current[1] * T
             check_state(x1, self.model, t_next)

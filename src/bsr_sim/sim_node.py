@@ -219,6 +219,9 @@ class SimNode(Node):
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._thrusts = np.zeros(self.geometry.n)
         self._thrusts_at: float | None = None  # time.monotonic() of the last command
+        # realtime: commands act from their arrival on, within the sample they arrive in
+        self._rt_changes: list[tuple[float, np.ndarray]] = []
+        self._tick_wall: float | None = None
         self._started = False
         self._start_wall = time.monotonic()
         self._finished = False
@@ -305,10 +308,14 @@ class SimNode(Node):
                                           "acknowledged the last messages within 2 s")
 
     # ------------------------------------------------------------------ stepping
-    def _advance(self) -> None:
-        """Step once with the current thrusts, publish, finish if the duration is reached."""
+    def _advance(self, segments: list[tuple[float, np.ndarray]] | None = None) -> None:
+        """Step once with the current thrusts (or the given within-sample segments), publish,
+        finish if the duration is reached."""
         try:
-            self.sim.make_step(self._thrusts)
+            if segments is not None and len(segments) > 1:
+                self.sim.make_step_segments(segments)
+            else:
+                self.sim.make_step(self._thrusts)
         except ModelDivergence as exc:
             self._error = f"model divergence: {exc}"
             self._stop_timers()
@@ -343,7 +350,9 @@ class SimNode(Node):
                                       throttle_duration_sec=2.0)
             return
         if not self._lockstep:
-            self._thrusts, self._thrusts_at = thrusts, time.monotonic()
+            now = time.monotonic()
+            self._rt_changes.append((now, thrusts))
+            self._thrusts_at = now
             return
         stamp_ns = stamp_to_ns(msg.header.stamp)
         awaited = self.sim.k * self._period_ns
@@ -395,17 +404,36 @@ class SimNode(Node):
         self._publish_measurements()  # same stamp t_0 again, for late subscribers
 
     def _on_tick(self) -> None:
+        now = time.monotonic()
         if self._first_tick:
             self._first_tick = False
             self._started = True
+            self._tick_wall = now
             self._publish_measurements()
             return
-        age = (None if self._thrusts_at is None else time.monotonic() - self._thrusts_at)
+        start = self._tick_wall if self._tick_wall is not None else now - self.model.T
+        span = max(now - start, 1e-6)
+        changes, self._rt_changes = self._rt_changes, []
+        self._tick_wall = now
+        age = (None if self._thrusts_at is None else now - self._thrusts_at)
         if age is None or age > self.run_settings.command_timeout_s:
             if age is not None and np.any(self._thrusts != 0.0):
                 self.command_timeouts += 1
             self._thrusts = np.zeros(self.geometry.n)
-        self._advance()
+            self._advance()
+            return
+        # the thrusts in force at the start of the sample, then each command from its arrival
+        segments: list[tuple[float, np.ndarray]] = []
+        t_prev, held = 0.0, self._thrusts
+        for arrival, thrusts in changes:
+            f = min(max((arrival - start) / span, 0.0), 1.0)
+            if f > t_prev:
+                segments.append((f - t_prev, held))
+                t_prev = f
+            held = thrusts
+        segments.append((1.0 - t_prev, held))
+        self._thrusts = held
+        self._advance(segments)
 
 
 def main(args: list[str] | None = None) -> None:
