@@ -216,11 +216,14 @@ def test_bad_sources_are_refused(tmp_path, capsys, content, match):
 
 
 def test_unsupported_kinds_are_refused(tmp_path, capsys):
-    for name, match in (("run.mcap", "MCAP"), ("run.bag", "unknown source kind")):
-        path = tmp_path / name
-        path.write_bytes(b"\x00")
-        assert main([str(path)]) == 2
-        assert match in capsys.readouterr().err
+    path = tmp_path / "run.bag"
+    path.write_bytes(b"\x00")
+    assert main([str(path)]) == 2
+    assert "unknown source kind '.bag'" in capsys.readouterr().err
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"not an mcap file")
+    assert main([str(path)]) == 2
+    assert "MCAP" in capsys.readouterr().err
 
 
 def test_yaml_floats_stay_floats():
@@ -228,3 +231,107 @@ def test_yaml_floats_stay_floats():
         s = _yaml_float(v)
         assert isinstance(yaml.safe_load(s), float), s
         assert math.isclose(yaml.safe_load(s), v, rel_tol=1e-6)
+
+
+def _write_recording(directory: Path, duration_s: float = 120.0, seed: int = 0) -> None:
+    """A recording as the recorder writes it (real CDR, real MCAP writer) of a lockstep
+    excitation run: camera fixes with 3 mm noise (2 % of the frames missed), IMU yaw with the
+    simulator's noise, the applied wrench, and a cmd/wrench that is deliberately wrong (twice
+    the applied one) to show which one is used. The t_0 messages are republished three
+    times, as the lockstep start does."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped, WrenchStamped
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    from bsr_ros.recorder import McapBagWriter, RecorderSettings, message_definition
+
+    plan = plan_excitation(duration_s, TRUE, seed=seed)
+    sim = Simulator(TRUE, SimSettings(initial_state=tuple(plan.x0), seed=seed + 7))
+    rng = np.random.default_rng(seed + 70)
+    w = McapBagWriter(directory, RecorderSettings(path=str(directory), fsync=False))
+    cid = {
+        "fix": w.add_topic("/bsr/localization/camera_fix",
+                           "geometry_msgs/msg/PoseWithCovarianceStamped",
+                           message_definition(PoseWithCovarianceStamped)),
+        "imu": w.add_topic("/bsr/imu/data", "sensor_msgs/msg/Imu", message_definition(Imu)),
+        "applied": w.add_topic("/bsr/thrusters/wrench_applied", "geometry_msgs/msg/WrenchStamped",
+                               message_definition(WrenchStamped)),
+        "cmd": w.add_topic("/bsr/cmd/wrench", "geometry_msgs/msg/WrenchStamped",
+                           message_definition(WrenchStamped)),
+    }
+    w.start(threaded=False)
+
+    def stamp(msg, ns):
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+        msg.header.frame_id = "pool"
+        return msg
+
+    base_ns = 1_000_000_000  # sim time starts at 1 s
+    for k in range(plan.tau.shape[0]):
+        ns = base_ns + k * 50_000_000
+        yaw, _ = sim.imu()
+        s = sim.state
+        fix = PoseWithCovarianceStamped()
+        fix.pose.pose.position.x = float(s[0] + rng.normal(0.0, POS_STD))
+        fix.pose.pose.position.y = float(s[1] + rng.normal(0.0, POS_STD))
+        fix.pose.pose.orientation.z, fix.pose.pose.orientation.w = 0.0, 1.0  # unused
+        imu = Imu()
+        imu.orientation.z, imu.orientation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+        out = []
+        for key, tau in (("applied", plan.tau[k]), ("cmd", 2.0 * plan.tau[k])):
+            msg = WrenchStamped()
+            msg.wrench.force.x, msg.wrench.torque.z = float(tau[0]), float(tau[1])
+            out.append((key, msg))
+        msgs = [("imu", imu)] + ([] if (k > 0 and rng.random() < 0.02) else [("fix", fix)])
+        for _ in range(3 if k == 0 else 1):
+            for key, msg in msgs + out:
+                w.put(cid[key], ns, ns, serialize_message(stamp(msg, ns)))
+        sim.make_step_wrench(plan.tau[k])
+    w.close()
+
+
+def test_identifies_from_an_mcap_recording(tmp_path):
+    pytest.importorskip("rclpy")
+    pytest.importorskip("mcap_ros2")
+    rec_dir = tmp_path / "excitation_run"
+    _write_recording(rec_dir)
+    out = tmp_path / "model.yaml"
+    proc = _cli(str(rec_dir), "--json", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    est = summary["estimates"]
+    err = {k: (est[k]["value"] - getattr(TRUE, k)) / abs(getattr(TRUE, k)) for k in NAMES}
+    print("MCAP: error [%]", {k: round(100 * v, 2) for k, v in err.items()},
+          "samples", summary["samples"])
+    assert "camera_fix" in summary["source"] and "wrench_applied" in summary["source"]
+    assert 2300 < summary["samples"] < 2400      # the missed frames are gone, t_0 once
+    for k in ("b1", "b2", "b3", "a2"):
+        assert abs(err[k]) < 0.05, (k, err[k])
+    for k in ("a1", "a3"):
+        z = (est[k]["value"] - getattr(TRUE, k)) / est[k]["std"]
+        assert abs(z) <= 3.0 or est[k]["poorly_determined"], (k, z)
+    ModelParams.from_yaml(out)
+    # the same through the .mcap file itself
+    mcap_file = next(rec_dir.glob("*.mcap"))
+    proc = _cli(str(mcap_file), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["estimates"]["b2"] == est["b2"]
+
+
+def test_mcap_without_positions_is_refused(tmp_path, capsys):
+    pytest.importorskip("rclpy")
+    pytest.importorskip("mcap_ros2")
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.serialization import serialize_message
+
+    from bsr_ros.recorder import McapBagWriter, RecorderSettings, message_definition
+
+    d = tmp_path / "no_fixes"
+    w = McapBagWriter(d, RecorderSettings(path=str(d), fsync=False))
+    cid = w.add_topic("/bsr/cmd/wrench", "geometry_msgs/msg/WrenchStamped",
+                      message_definition(WrenchStamped))
+    w.start(threaded=False)
+    w.put(cid, 1, 1, serialize_message(WrenchStamped()))
+    w.close()
+    assert main([str(d)]) == 2
+    assert "no localization/camera_fix or odom messages" in capsys.readouterr().err

@@ -7,11 +7,13 @@ Usage::
 
 ``SOURCE`` is a CSV time series as ``bsr-simulate --out`` and ``bsr-launch sim --out`` write
 it (header ``t,x,y,theta,u,r,...,Fu,Fr,...``; row ``k`` holds the measured pose at ``t[k]`` and
-the thrust command ``[Fu, Fr]`` held from ``t[k]`` to ``t[k+1]``). Only ``t``, ``x``, ``y``,
-``theta``, ``Fu`` and ``Fr`` are used: as in the paper the speeds come from differencing the
-positions and headings (:func:`bsr_model.identification.identify`), the logged ``u`` and
-``r`` columns are ignored. MCAP recordings are not read yet (no recording reader is available
-in this version); convert them to the CSV columns above.
+the thrust command ``[Fu, Fr]`` held from ``t[k]`` to ``t[k+1]``), or an MCAP recording of
+:mod:`bsr_ros.recorder` (the ``.mcap`` file or its directory; positions from
+``localization/camera_fix``, headings from ``imu/data``, thrust from
+``thrusters/wrench_applied`` or ``cmd/wrench``, see :func:`load_mcap`). From a CSV only ``t``,
+``x``, ``y``, ``theta``, ``Fu`` and ``Fr`` are used: as in the paper the speeds come from
+differencing the positions and headings (:func:`bsr_model.identification.identify`), the
+logged ``u`` and ``r`` columns are ignored.
 
 The estimates are printed with their covariance-based standard uncertainty, the fit quality of
 each equation (R^2, normalised RMS residual, condition number of the scaled information
@@ -54,7 +56,8 @@ from bsr_model.identification import (
 )
 from bsr_model.params import ModelParams
 
-__all__ = ["Record", "SourceError", "load_csv", "load_record", "main", "model_yaml"]
+__all__ = ["Record", "SourceError", "load_csv", "load_mcap", "load_record", "main",
+           "model_yaml"]
 
 #: Columns of the CSV time series the identification needs.
 REQUIRED_COLUMNS = ("t", "x", "y", "theta", "Fu", "Fr")
@@ -140,18 +143,149 @@ def load_csv(path: str | Path) -> Record:
     return Record(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4:6], str(path))
 
 
+#: Topics read from an MCAP recording, in order of preference (relative to the namespace).
+POSITION_TOPICS = ("localization/camera_fix", "odom")
+HEADING_TOPICS = ("imu/data",)
+WRENCH_TOPICS = ("thrusters/wrench_applied", "cmd/wrench")
+
+
+def _find_topic(topics: Any, names: tuple[str, ...], where: str) -> str | None:
+    """The recorded topic (fully qualified) for the first of ``names`` present."""
+    for name in names:
+        hits = sorted(t for t in topics if t == "/" + name or t.endswith("/" + name))
+        if len(hits) == 1:
+            return hits[0]
+        if len(hits) > 1:
+            raise SourceError(f"'{where}': several namespaces record {name} "
+                              f"({', '.join(hits)}); identification needs one robot")
+    return None
+
+
+def _stamp_ns(msg: Any) -> int:
+    st = msg.header.stamp
+    return int(st.sec) * 1_000_000_000 + int(st.nanosec)
+
+
+def _yaw(q: Any) -> float:
+    """Yaw [rad] of a quaternion (rotation about z first, REP-103)."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def _held_mean(switch_t: NDArray, values: NDArray, grid: NDArray) -> NDArray:
+    """Time mean over each ``[grid[k], grid[k+1])`` of a signal that takes ``values[j]`` from
+    ``switch_t[j]`` on (zero before the first switch); shape (len(grid) - 1, m)."""
+    seg = np.diff(switch_t)
+    cum = np.vstack([np.zeros((1, values.shape[1])),
+                     np.cumsum(values[:-1] * seg[:, None], axis=0)])
+
+    def integral(t: NDArray) -> NDArray:
+        j = np.searchsorted(switch_t, t, side="right") - 1
+        out = np.zeros((t.size, values.shape[1]))
+        ok = j >= 0
+        jj = j[ok]
+        out[ok] = cum[jj] + values[jj] * (t[ok] - switch_t[jj])[:, None]
+        return out
+
+    F = integral(grid)
+    return np.diff(F, axis=0) / np.diff(grid)[:, None]
+
+
+def load_mcap(path: str | Path) -> Record:
+    """Read a recording of :mod:`bsr_ros.recorder` (an ``.mcap`` file or its directory).
+
+    Positions come from ``localization/camera_fix`` (the raw camera fixes; ``odom`` if no fix
+    was recorded), headings from ``imu/data`` at the same stamps (the fix's own orientation
+    without an IMU), and the thrust from ``thrusters/wrench_applied`` (the wrench the
+    allocated thrusts give; ``cmd/wrench`` if absent). Repeated stamps (the lockstep start
+    republishes ``t_0``) keep their first message. The wrench stamped ``t_k`` (it answers the
+    measurements of ``t_k``) is held until the next wrench stamp; over each interval between
+    two fixes the time mean of that held wrench is the interval's input (the exact one when
+    no fix is missing).
+
+    Raises
+    ------
+    SourceError
+        Unreadable recording, or missing position or wrench topics.
+    """
+    where = str(path)
+    try:
+        from bsr_ros.recorder import RecordingError, read_recording
+    except ImportError as exc:  # the mcap readers are optional dependencies
+        raise SourceError(f"'{where}': reading MCAP needs the 'mcap' and 'mcap_ros2' "
+                          f"packages ({exc})") from None
+    try:
+        probe = read_recording(path, decode=[])
+        pos_topic = _find_topic(probe.topics, POSITION_TOPICS, where)
+        head_topic = _find_topic(probe.topics, HEADING_TOPICS, where)
+        wr_topic = None
+        counts = probe.counts()
+        for name in WRENCH_TOPICS:   # the first wrench topic that has messages
+            cand = _find_topic(probe.topics, (name,), where)
+            if cand is not None and counts.get(cand, 0):
+                wr_topic = cand
+                break
+        if pos_topic is None or not counts.get(pos_topic, 0):
+            raise SourceError(f"'{where}': no {' or '.join(POSITION_TOPICS)} messages")
+        if wr_topic is None:
+            raise SourceError(f"'{where}': no {' or '.join(WRENCH_TOPICS)} messages")
+        topics = [t for t in (pos_topic, head_topic, wr_topic) if t]
+        rec = read_recording(path, decode=topics)
+    except RecordingError as exc:
+        raise SourceError(str(exc)) from None
+    fixes: dict[int, tuple[float, float, float]] = {}
+    for m in rec.on(pos_topic):
+        pose = m.message.pose.pose
+        fixes.setdefault(_stamp_ns(m.message),
+                         (pose.position.x, pose.position.y, _yaw(pose.orientation)))
+    imu: dict[int, float] = {}
+    if head_topic:
+        for m in rec.on(head_topic):
+            imu.setdefault(_stamp_ns(m.message), _yaw(m.message.orientation))
+    wrench: dict[int, tuple[float, float]] = {}
+    for m in rec.on(wr_topic):
+        w = m.message.wrench
+        wrench.setdefault(_stamp_ns(m.message), (w.force.x, w.torque.z))
+    ks = np.array(sorted(fixes), dtype=np.int64)
+    if imu:
+        # the IMU sample of each fix's stamp (nearest within half a sample interval)
+        ik = np.array(sorted(imu), dtype=np.int64)
+        half = 0.5 * float(np.median(np.diff(ks))) if ks.size > 1 else 0.0
+        j = np.searchsorted(ik, ks)
+        lo, hi = np.clip(j - 1, 0, ik.size - 1), np.clip(j, 0, ik.size - 1)
+        near = np.where(np.abs(ik[hi] - ks) < np.abs(ik[lo] - ks), hi, lo)
+        ok = np.abs(ik[near] - ks) <= half
+        ks, near = ks[ok], near[ok]
+        heading = np.array([imu[int(ik[i])] for i in near])
+    else:
+        heading = np.array([fixes[int(k)][2] for k in ks])
+    if ks.size < 3:
+        raise SourceError(f"'{where}': {ks.size} usable position samples; need at least 3")
+    xy = np.array([fixes[int(k)][:2] for k in ks])
+    wk = np.array(sorted(wrench), dtype=np.int64)
+    wv = np.array([wrench[int(k)] for k in wk])
+    t0 = int(ks[0])
+    t = (ks - t0) * 1e-9
+    tau = _held_mean((wk - t0) * 1e-9, wv, t)
+    if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(heading))
+            and np.all(np.isfinite(tau))):
+        raise SourceError(f"'{where}': non-finite poses or wrenches")
+    return Record(t, xy[:, 0], xy[:, 1], heading, tau,
+                  f"{where} ({pos_topic}, {head_topic or pos_topic} heading, {wr_topic})")
+
+
 def load_record(path: str | Path) -> Record:
-    """Load SOURCE by its suffix (``.csv``; ``.mcap`` is refused with the reason)."""
+    """Load SOURCE: a ``.csv`` time series, or an MCAP recording (``.mcap`` file or a
+    recording directory holding one)."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix == ".csv":
         return load_csv(p)
-    if suffix == ".mcap":
-        raise SourceError(f"'{p}': MCAP recordings cannot be read by this version of "
-                          "bsr-identify (no recording reader is available); export the "
-                          "columns t,x,y,theta,Fu,Fr to CSV")
+    if suffix == ".mcap" or (p.is_dir() and any(p.glob("*.mcap"))):
+        return load_mcap(p)
+    if not p.exists():
+        raise SourceError(f"'{p}' does not exist")
     raise SourceError(f"'{p}': unknown source kind '{suffix or '(none)'}'; expected a .csv "
-                      "time series")
+                      "time series or an MCAP recording")
 
 
 # --------------------------------------------------------------------------- output
@@ -270,7 +404,8 @@ def _format(summary: dict[str, Any]) -> str:
 # ----------------------------------------------------------------------------- main
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="bsr-identify", description=__doc__.splitlines()[0])
-    ap.add_argument("source", metavar="SOURCE", help="CSV time series (t,x,y,theta,...,Fu,Fr)")
+    ap.add_argument("source", metavar="SOURCE", help="CSV time series (t,x,y,theta,...,Fu,Fr) "
+                    "or MCAP recording (.mcap file or recording directory)")
     ap.add_argument("--out", default=None, help="write the identified model as a ROS 2 "
                     "parameter file (YAML)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
