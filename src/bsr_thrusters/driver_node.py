@@ -22,7 +22,18 @@ Neutral (every thrust 0, every pulse neutral)
       simulator cannot take the neutral command for the answer to newer measurements (a wall
       hiccup must not change a deterministic run); in real time every command applies at once.
 
-    The reason is the diagnostics' message (level WARN while neutral after a fault).
+    * while more than one publisher is on ``cmd/wrench`` (two controllers, a stray test tool):
+      every wrench is refused and answered with a neutral command carrying its stamp, and the
+      diagnostics are at level ERROR naming the topic and the publisher count. The count
+      (``count_publishers``, a graph query of about 15 us) is checked on every steady-clock
+      watchdog tick and on every wrench, so a second controller's first commands are refused
+      as soon as discovery has announced it. When the count is back to one the driver
+      resumes with the next wrench (never with one received while refusing). A publisher whose
+      process was killed stays in the graph until DDS declares its participant lost (its lease
+      duration), so refusal may outlast a killed second controller by that long.
+
+    The reason is the diagnostics' message (level WARN while neutral after a fault, ERROR while
+    refusing a second publisher).
 
 Backends (``driver.backend``)
     ``sim``: the topics above are the whole output (the simulator consumes
@@ -168,7 +179,9 @@ class DriverNode(Node):
                                                   command_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos())
-        self.create_subscription(WrenchStamped, "cmd/wrench", self._on_wrench, command_qos())
+        self._sub_wrench = self.create_subscription(WrenchStamped, "cmd/wrench",
+                                                    self._on_wrench, command_qos())
+        self._wrench_topic = self._sub_wrench.topic_name  # resolved, e.g. /bsr/cmd/wrench
 
         # state
         self._active = False            # a valid, fresh wrench is being applied
@@ -177,12 +190,18 @@ class DriverNode(Node):
         self._thrusts = np.zeros(self.geometry.n)
         self._pulses = self.pwm.neutral()
         self._reason = "no command yet"
+        self._cmd_publisher_count = 0   # publishers on cmd/wrench at the last check
+        self._refusing = False          # more than one publisher: every wrench refused
+        self._conflict_count = 0        # publisher count named in the refusal reason
+        self._cmd_publisher_nodes = ""  # their nodes, looked up when the count changes
         # counters (diagnostics)
         self.commands = 0
         self.rejected = 0
         self.timeouts = 0
         self.not_exact = 0
         self.link_refused = 0
+        self.publisher_conflicts = 0    # times a second publisher appeared
+        self.refused_conflict = 0       # wrenches refused because of it
 
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s.watchdog_period_s, self._on_watchdog, clock=steady)
@@ -238,10 +257,71 @@ class DriverNode(Node):
             return to_stamp(int(self._last_stamp_ns))
         return to_stamp(int(self.get_clock().now().nanoseconds))
 
+    def _check_publishers(self) -> bool:
+        """Count the publishers on ``cmd/wrench``; enter or leave the refusing state.
+
+        Returns
+        -------
+        bool
+            True while refusing (more than one publisher).
+        """
+        n = self.count_publishers(self._wrench_topic)
+        self._cmd_publisher_count = n
+        if n > 1:
+            if not self._refusing:
+                self._refusing = True
+                self.publisher_conflicts += 1
+                self._cmd_publisher_nodes = self._publisher_nodes()
+                self.get_logger().error(
+                    f"{n} publishers on '{self._wrench_topic}' (nodes: "
+                    f"{self._cmd_publisher_nodes}): refusing every command, thrusters neutral, "
+                    f"until only one controller publishes there")
+                if self._last_stamp_ns is None:  # nothing was ever commanded: nothing to undo
+                    self._reason = self._conflict_reason(n)
+                    self._publish_diagnostics()
+                else:
+                    self._go_neutral(self._latest_stamp(), self._conflict_reason(n))
+            elif n != self._conflict_count:
+                self._cmd_publisher_nodes = self._publisher_nodes()
+                self._reason = self._conflict_reason(n)
+        elif self._refusing:
+            self._refusing = False
+            self.get_logger().info(
+                f"{n} publisher(s) on '{self._wrench_topic}' again: accepting the next command")
+            self._reason = (f"neutral: the extra publisher on '{self._wrench_topic}' is gone; "
+                            f"waiting for the next wrench")
+            self._publish_diagnostics()
+        return self._refusing
+
+    def _publisher_nodes(self) -> str:
+        """The nodes publishing on ``cmd/wrench``, as ``/ns/name`` (``?`` while discovery has
+        not named a node yet)."""
+        names = []
+        for info in self.get_publishers_info_by_topic(self._wrench_topic):
+            if info.node_name.startswith("_NODE_NAME_UNKNOWN"):
+                names.append("?")
+            else:
+                names.append(f"{info.node_namespace.rstrip('/')}/{info.node_name}")
+        return ", ".join(sorted(names))
+
+    def _conflict_reason(self, n: int) -> str:
+        self._conflict_count = n
+        return (f"refusing commands: {n} publishers on '{self._wrench_topic}' (only one "
+                f"controller may command the thrusters); thrusters neutral")
+
     # ------------------------------------------------------------------ callbacks
     def _on_wrench(self, msg: WrenchStamped) -> None:
         stamp = msg.header.stamp
         self._last_stamp_ns = max(self._last_stamp_ns or 0, stamp_to_ns(stamp))
+        if self._check_publishers():
+            # answered with neutral, stamped like the refused wrench (lockstep still steps)
+            self.refused_conflict += 1
+            self._cmd_at = None
+            self._active = False
+            self._thrusts = np.zeros(self.geometry.n)
+            self._pulses = self.pwm.neutral()
+            self._emit(stamp, self._thrusts, self._pulses, np.zeros(2))
+            return
         w = wrench_from_msg(msg)
         if w is None:
             self.rejected += 1
@@ -264,6 +344,7 @@ class DriverNode(Node):
         self._emit(stamp, alloc.thrusts, self._pulses, alloc.wrench)
 
     def _on_watchdog(self) -> None:
+        self._check_publishers()
         if not self._active or self._cmd_at is None:
             # keep the firmware fed with neutral
             self._send_link(self.pwm.neutral(), np.zeros(self.geometry.n))
@@ -282,12 +363,18 @@ class DriverNode(Node):
 
     def _status(self) -> Any:
         level = "OK"
-        if self._reason.startswith("neutral:"):
+        if self._refusing:
+            level = "ERROR"
+        elif self._reason.startswith("neutral:"):
             level = "WARN"
         values: dict[str, Any] = {
             "backend": self.settings.backend, "state": "active" if self._active else "neutral",
             "commands": self.commands, "rejected_non_finite": self.rejected,
             "timeouts": self.timeouts, "not_achievable": self.not_exact,
+            "cmd_publishers": self._cmd_publisher_count,
+            "cmd_publisher_nodes": self._cmd_publisher_nodes if self._refusing else "",
+            "publisher_conflicts": self.publisher_conflicts,
+            "refused_second_publisher": self.refused_conflict,
             "cmd_timeout_s": self.settings.cmd_timeout_s,
             "thrusts_n": " ".join(f"{t:.4g}" for t in self._thrusts),
         }
