@@ -68,7 +68,7 @@ def test_jacobian_matches_finite_differences(drag, x):
     np.testing.assert_allclose(B, Bn, atol=1e-6)
 
 
-@pytest.mark.parametrize("u", [0.0, 0.3, 0.499, 0.5, 0.8, -0.3])
+@pytest.mark.parametrize("u", [0.0, 0.3, 0.499, 0.5, 0.8, -0.3, 0.4807, 0.4815, 0.5165, 0.5173])
 def test_closed_form_zoh_equals_matrix_exponential(u):
     p = ModelParams()
     x = np.array([0.3, 0.1, 1.1, u, 0.25])

@@ -136,3 +136,49 @@ def test_backstepping_unclipped_exceeds_limits_clipped_does_not():
     assert metrics(run)["limit_violations"] > 0
     run = run_closed_loop(tr, Backstepping(p, BacksteppingSettings(clip=True)), p)
     assert np.all(np.abs(run.tau) <= np.array(p.tau_max) + 1e-12)
+
+
+def test_fused_condensing_equals_matrix_exponentials_and_a_plain_recursion():
+    """The MPC's loop-free condensing against scipy's expm and the textbook recursion."""
+    import scipy.linalg
+
+    from bsr_model.linearization import continuous_jacobians
+    from bsr_mpc.mpc import _zoh_condense
+
+    p = ModelParams()
+    rng = np.random.default_rng(3)
+    N, M = 25, 15
+    lin = rng.normal(size=(N, 5))
+    lin[:, 3] = rng.uniform(-0.9, 0.9, N)
+    lin[:, 4] = rng.uniform(-0.7, 0.7, N)
+    tau_nom = rng.normal(size=(N, 2)) * [1.0, 0.05]
+    off = rng.normal(size=(N, 2)) * [0.1, 0.01]
+    dx0 = rng.normal(size=5) * 0.1
+    mask = (np.arange(M)[None, :] <= np.minimum(np.arange(N), M - 1)[:, None]).astype(float)
+    mu = np.zeros((N, 2 * M))
+    mr = np.zeros((N, 2 * M))
+    mu[:, 0::2], mr[:, 1::2] = mask, mask
+    TW, nxt = _zoh_condense(lin, tau_nom, off, dx0, (mu, mr), p, with_next=True)
+    # reference: block matrix exponentials and the plain recursion x+ = A x + B tau + defect
+    Ads, Bds, Gs = [], [], []
+    for k in range(N):
+        A, B = continuous_jacobians(lin[k], p)
+        Mx = np.zeros((10, 10))
+        Mx[:5, :5], Mx[:5, 5:] = A, np.eye(5)
+        E = scipy.linalg.expm(Mx * p.T)
+        Ads.append(E[:5, :5])
+        Gs.append(E[:5, 5:])
+        Bds.append(E[:5, 5:] @ B)
+    from bsr_model.dynamics import f
+
+    nxt_ref = np.array([lin[k] + Gs[k] @ f(lin[k], tau_nom[k], p) for k in range(N)])
+    np.testing.assert_allclose(nxt, nxt_ref, atol=1e-12)
+    defect = np.vstack([nxt_ref[:-1] - lin[1:], np.zeros((1, 5))])
+    X = np.zeros((5, 2 * M + 1))
+    X[:, -1] = dx0
+    for k in range(N):
+        inj = np.zeros((5, 2 * M + 1))
+        inj[:, :-1] = (Bds[k][:, None, :] * mask[k][None, :, None]).reshape(5, 2 * M)
+        inj[:, -1] = Bds[k] @ off[k] + defect[k]
+        X = Ads[k] @ X + inj
+        np.testing.assert_allclose(TW[k], X, atol=1e-10, rtol=1e-9)

@@ -69,37 +69,43 @@ def continuous_jacobians(x: ArrayLike, p: ModelParams) -> tuple[NDArray, NDArray
 
 
 _INV_FACT = [1.0 / math.factorial(k) for k in range(16)]
-_SERIES_TERMS = 10
+#: Below this |lam T| the closed forms lose digits to cancellation and a series is used.
+_SMALL_Z = 0.02
+_SERIES_TERMS = 7  # truncation error < 0.02^7 / 7! ~ 3e-16 relative
 
 
-def _phi_series(z: NDArray, n: int) -> NDArray:
-    """``sum_k (-z)^k / (k+n)!`` by Horner's rule (|z| < 0.2: error below 1e-16)."""
-    h = np.full_like(z, _INV_FACT[_SERIES_TERMS + n])
-    for k in range(_SERIES_TERMS - 1, -1, -1):
-        h = h * (-z) + _INV_FACT[k + n]
-    return h
+#: Row n-1 holds 1/(K+n)!, ..., 1/n! (highest power first) for phi_n, n = 1..3.
+_SERIES_COEF = np.array([[_INV_FACT[k + n] for k in range(_SERIES_TERMS, -1, -1)]
+                         for n in (1, 2, 3)])
 
 
 def phi_functions(lam: ArrayLike, T: float) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """``phi_0..phi_3`` of a decay rate ``lam`` [1/s] over ``[0, T]``.
 
     ``phi_0 = exp(-lam T)``, ``phi_1 = (1 - phi_0)/lam``, ``phi_2 = (T - phi_1)/lam``,
-    ``phi_3 = (T^2/2 - phi_2)/lam``; a Taylor series is used where ``|lam T| < 0.2``, so
+    ``phi_3 = (T^2/2 - phi_2)/lam``; a Taylor series is used where ``|lam T| < 0.02``, so
     ``lam`` may be zero or negative (the literal model's unstable surge above the drag peak).
+    The closed forms keep a relative accuracy better than 1e-11 down to that threshold.
     """
     lam = np.asarray(lam, dtype=float)
     z = lam * T
     p0 = np.exp(-z)
-    small = np.abs(z) < 0.2
+    small = np.abs(z) < _SMALL_Z
+    if not np.any(small):
+        p1 = -np.expm1(-z) / lam
+        p2 = (T - p1) / lam
+        return p0, p1, p2, (0.5 * T * T - p2) / lam
     ls = np.where(small, 1.0, lam)
     p1 = -np.expm1(-z) / ls
     p2 = (T - p1) / ls
     p3 = (0.5 * T * T - p2) / ls
-    if np.any(small):
-        zz = np.where(small, z, 0.0)
-        p1 = np.where(small, T * _phi_series(zz, 1), p1)
-        p2 = np.where(small, T * T * _phi_series(zz, 2), p2)
-        p3 = np.where(small, T**3 * _phi_series(zz, 3), p3)
+    zz = -z[small]
+    h = _SERIES_COEF[:, :1] * np.ones_like(zz)  # phi_1..phi_3 together, Horner's rule
+    for k in range(1, _SERIES_TERMS + 1):
+        h = h * zz + _SERIES_COEF[:, k: k + 1]
+    p1[small] = T * h[0]
+    p2[small] = T * T * h[1]
+    p3[small] = T**3 * h[2]
     return p0, p1, p2, p3
 
 

@@ -75,7 +75,12 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from bsr_model.config import Param, validate
-from bsr_model.linearization import discretize_euler, discretize_zoh, exp_euler_step
+from bsr_model.linearization import (
+    discretize_euler,
+    discretize_zoh,
+    exp_euler_step,
+    phi_functions,
+)
 from bsr_model.params import ModelParams
 
 from .base import StepInfo, wrap_angle
@@ -115,7 +120,9 @@ MPC_PARAMS: tuple[Param, ...] = (
     Param("mpc.osqp_rho", 1.0, "OSQP initial ADMM step size rho", lo=1e-6, hi=1e6),
     Param("mpc.osqp_scaling", 10, "OSQP Ruiz scaling iterations",
           kind="int", lo=0, hi=100),
-    Param("mpc.polish", True, "OSQP solution polishing (exact active set after ADMM)",
+    Param("mpc.adaptive_rho", True, "OSQP adaptive ADMM step size (refactors the KKT matrix "
+          "when rho changes)", kind="bool"),
+    Param("mpc.polish", False, "OSQP solution polishing (exact active set after ADMM)",
           kind="bool"),
     Param("mpc.time_limit_s", 0.0, "OSQP time limit per solve [s] (0 = none)", lo=0.0, hi=10.0),
     Param("mpc.fallback_steps", 5, "steps of the shifted previous plan after a failed solve "
@@ -148,7 +155,8 @@ class MpcSettings:
     eps_rel: float = 1e-3
     osqp_rho: float = 1.0
     osqp_scaling: int = 10
-    polish: bool = True
+    adaptive_rho: bool = True
+    polish: bool = False
     time_limit_s: float = 0.0
     fallback_steps: int = 5
 
@@ -233,40 +241,110 @@ def _tril(n: int) -> NDArray:
     return _TRIL[n]
 
 
-def _propagate_chain(Ad: NDArray, V: NDArray, X0: NDArray) -> NDArray:
-    """The same recursion, exploiting the triangular chain structure of the BSR's ZOH matrices.
+def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray,
+                  masks: tuple[NDArray, NDArray], p: ModelParams, with_next: bool
+                  ) -> tuple[NDArray, NDArray | None]:
+    """Fused fast path of :func:`bsr_model.linearization.discretize_zoh`, the exponential-Euler
+    nominal step and the condensing recursion, for the BSR's structure.
 
-    ``r`` and ``u`` are scalar first-order recursions (``Ad[4,4]``, ``Ad[3,3]`` > 0), so
-    their responses are ``exp(cumsum(log a))`` ratios; ``theta`` integrates ``r``, and ``x``,
-    ``y`` integrate ``theta``, ``u`` and ``r``, which are cumulative sums. No Python loop over
-    the horizon.
+    Only the nine non-trivial entries of each ``Ad_k`` and the seven of each ``Bd_k`` are
+    formed (closed-form ZOH, see :mod:`bsr_model.linearization`), and the increments'
+    influence is propagated along the r -> theta -> (x, y) and u -> (x, y) chain with
+    cumulative products and sums. Returns ``TW`` (N, 5, 2 Nc + 1), the prediction
+    sensitivities with the free response as last column, and (when ``with_next``) the
+    nonlinear exponential-Euler successors of the nominal points (N, 5).
     """
-    N = V.shape[0]
+    T = p.T
+    th, u, r = lin_pts[:, 2], lin_pts[:, 3], lin_pts[:, 4]
+    alpha = (p.b2 + 2.0 * p.b3_eff * np.abs(u)) / p.b1
+    beta = (p.a2 + 2.0 * p.a3_eff * np.abs(r)) / p.a1
+    ea, pa1, pa2, _ = phi_functions(alpha, T)
+    eb, pb1, pb2, pb3 = phi_functions(beta, T)
+    c, s = np.cos(th), np.sin(th)
+    us, uc = u * s, u * c
+    # Bd entries (Fu column: rows 0, 1, 3; Fr column: rows 0, 1, 2, 4)
+    b0u, b1u, b3u = c * pa2 / p.b1, s * pa2 / p.b1, pa1 / p.b1
+    b0r, b1r, b2r, b4r = -us * pb3 / p.a1, uc * pb3 / p.a1, pb2 / p.a1, pb1 / p.a1
+    nxt = None
+    if with_next:
+        gu = (tau_nom[:, 0] - (p.b2 * u + p.b3_eff * u * np.abs(u))) / p.b1
+        gr = (tau_nom[:, 1] - (p.a2 * r + p.a3_eff * r * np.abs(r))) / p.a1
+        hT2 = 0.5 * T * T
+        nxt = lin_pts.copy()
+        nxt[:, 0] += T * uc - us * hT2 * r + c * pa2 * gu - us * pb3 * gr
+        nxt[:, 1] += T * us + uc * hT2 * r + s * pa2 * gu + uc * pb3 * gr
+        nxt[:, 2] += T * r + pb2 * gr
+        nxt[:, 3] += pa1 * gu
+        nxt[:, 4] += pb1 * gr
+    mu, mr = masks
+    N, C = mu.shape[0], mu.shape[1] + 1
+    ou, orr = off[:, 0], off[:, 1]
+
+    def inject(bu: NDArray | None, br: NDArray | None, extra: NDArray | None) -> NDArray:
+        v = np.empty((N, C))
+        if bu is not None and br is not None:
+            np.add(bu[:, None] * mu, br[:, None] * mr, out=v[:, :-1])
+            d = bu * ou + br * orr
+        elif bu is not None:
+            np.multiply(bu[:, None], mu, out=v[:, :-1])
+            d = bu * ou
+        else:
+            np.multiply(br[:, None], mr, out=v[:, :-1])
+            d = br * orr
+        v[:, -1] = d if extra is None else d + extra
+        return v
+
     tril = _tril(N)
 
-    def first_order(a: NDArray, v: NDArray, x0: NDArray) -> NDArray:
+    def first_order(a: NDArray, v: NDArray, x0: float) -> NDArray:
         lg = np.cumsum(np.log(a))
         d = lg[:, None] - lg[None, :]
-        np.minimum(d, 700.0, out=d)  # the upper triangle is masked out; keep it finite
+        np.minimum(d, 700.0, out=d)
         K = np.exp(d)
         K *= tril
-        return K @ v + np.exp(lg)[:, None] * x0[None, :]
+        out = K @ v
+        if x0 != 0.0:
+            out[:, -1] += np.exp(lg) * x0
+        return out
 
-    r_next = first_order(Ad[:, 4, 4], V[:, 4, :], X0[4])
-    u_next = first_order(Ad[:, 3, 3], V[:, 3, :], X0[3])
-    r_cur = np.vstack([X0[4][None, :], r_next[:-1]])
-    u_cur = np.vstack([X0[3][None, :], u_next[:-1]])
-    th_next = X0[2][None, :] + np.cumsum(Ad[:, 2, 4, None] * r_cur + V[:, 2, :], axis=0)
-    th_cur = np.vstack([X0[2][None, :], th_next[:-1]])
-    out = np.empty_like(V)
-    for row in (0, 1):
-        inc = (Ad[:, row, 2, None] * th_cur + Ad[:, row, 3, None] * u_cur
-               + Ad[:, row, 4, None] * r_cur + V[:, row, :])
-        out[:, row, :] = X0[row][None, :] + np.cumsum(inc, axis=0)
+    # defects of the shooting nodes: F(xbar_k) - xbar_{k+1}; the last node's successor is
+    # its own nonlinear step, so its defect is zero
+    defect = (nxt[:-1] - lin_pts[1:]) if nxt is not None else None
+
+    def dcol(i: int) -> NDArray | None:
+        if defect is None:
+            return None
+        out = np.zeros(N)
+        out[:-1] = defect[:, i]
+        return out
+
+    r_next = first_order(eb, inject(None, b4r, dcol(4)), float(dx0[4]))
+    u_next = first_order(ea, inject(b3u, None, dcol(3)), float(dx0[3]))
+    r_cur = np.empty_like(r_next)
+    r_cur[0] = 0.0
+    r_cur[0, -1] = dx0[4]
+    r_cur[1:] = r_next[:-1]
+    u_cur = np.empty_like(u_next)
+    u_cur[0] = 0.0
+    u_cur[0, -1] = dx0[3]
+    u_cur[1:] = u_next[:-1]
+    th_next = np.cumsum(pb1[:, None] * r_cur + inject(None, b2r, dcol(2)), axis=0)
+    th_next[:, -1] += dx0[2]
+    th_cur = np.empty_like(th_next)
+    th_cur[0] = 0.0
+    th_cur[0, -1] = dx0[2]
+    th_cur[1:] = th_next[:-1]
+    out = np.empty((N, 5, C))
+    for row, (a2_, a3_, a4_, bu, br) in enumerate(((-us * T, c * pa1, -us * pb2, b0u, b0r),
+                                                   (uc * T, s * pa1, uc * pb2, b1u, b1r))):
+        inc = (a2_[:, None] * th_cur + a3_[:, None] * u_cur + a4_[:, None] * r_cur
+               + inject(bu, br, dcol(row)))
+        out[:, row, :] = np.cumsum(inc, axis=0)
+        out[:, row, -1] += dx0[row]
     out[:, 2, :] = th_next
     out[:, 3, :] = u_next
     out[:, 4, :] = r_next
-    return out
+    return out, nxt
 
 
 class LtvMpc:
@@ -300,6 +378,11 @@ class LtvMpc:
         kk = np.minimum(np.arange(self.N), self.M - 1)[:, None]
         jj = np.arange(self.M)[None, :]
         self._input_mask = ((jj <= kk) if incremental else (jj == kk)).astype(float)
+        mu = np.zeros((self.N, 2 * self.M))
+        mr = np.zeros((self.N, 2 * self.M))
+        mu[:, 0::2] = self._input_mask
+        mr[:, 1::2] = self._input_mask
+        self._masks = (mu, mr)
         # decision variables are scaled to about [-1, 1]: z = D zhat
         self._dvec = np.tile(self._dtau_max if incremental else self._tau_max, self.M)
         self._rdiag = np.tile(np.array(s.r), self.M) * self._dvec**2
@@ -365,7 +448,7 @@ class LtvMpc:
         settings: dict[str, Any] = dict(
             verbose=False, warm_starting=True, polishing=self.s.polish,
             max_iter=self.s.max_iter, eps_abs=self.s.eps_abs, eps_rel=self.s.eps_rel,
-            check_termination=5, adaptive_rho=True, rho=self.s.osqp_rho,
+            check_termination=5, adaptive_rho=self.s.adaptive_rho, rho=self.s.osqp_rho,
             scaling=self.s.osqp_scaling,
         )
         if self.s.time_limit_s > 0:
@@ -450,7 +533,6 @@ class LtvMpc:
         x = x.copy()
         x[2] = xd[0, 2] + wrap_angle(x[2] - xd[0, 2])
         # nominal trajectory
-        defect = None
         if self.s.linearization == "rollout":
             tau_nom = np.vstack([self.plan[1:], self.plan[-1:]])
             xbar = self._rollout(x, tau_nom)
@@ -471,31 +553,30 @@ class LtvMpc:
             xbar = xd.copy()
             dx0 = x - xd[0]
         lin_pts = xbar[:N]
+        nz2 = 2 * M
+        off = self.tau_prev - tau_nom if self.incremental else -tau_nom
+        shoot = self.s.linearization == "shooting" and self._pred_prev is not None
         if self.s.discretization == "zoh":
-            Ad, Bd, G = discretize_zoh(lin_pts, p)
-            if self.s.linearization == "shooting" and self._pred_prev is not None:
-                nxt = exp_euler_step(lin_pts, tau_nom, G, p)
+            TW, nxt = _zoh_condense(lin_pts, tau_nom, off, dx0, self._masks, p, shoot)
+            if shoot:
                 xbar[N] = nxt[-1]
-                defect = nxt - xbar[1:]
-        else:
+        else:  # the paper's forward Euler, for comparison (general matrices, a loop)
             AB = [discretize_euler(xi, p) for xi in lin_pts]
             Ad = np.array([a for a, _ in AB])
             Bd = np.array([b for _, b in AB])
-        # condensing: dx_k = Theta_k z + w_k, k = 1..N; w is carried as one more column
-        nz2 = 2 * M
-        drive = np.einsum("kij,kj->ki", Bd, self.tau_prev - tau_nom if self.incremental
-                          else -tau_nom)
-        if defect is not None:
-            drive += defect
-        V = np.empty((N, 5, nz2 + 1))
-        V[:, :, :nz2] = (Bd[:, :, None, :] * self._input_mask[:, None, :, None]).reshape(
-            N, 5, nz2)
-        V[:, :, -1] = drive
-        X0 = np.zeros((5, nz2 + 1))
-        X0[:, -1] = dx0
-        if self.s.discretization == "zoh":
-            TW = _propagate_chain(Ad, V, X0)
-        else:
+            drive = np.einsum("kij,kj->ki", Bd, off)
+            if shoot:
+                _, _, G = discretize_zoh(lin_pts, p)
+                nxt = exp_euler_step(lin_pts, tau_nom, G, p)
+                xbar[N] = nxt[-1]
+                drive += nxt - xbar[1:]
+            # condensing: dx_k = Theta_k z + w_k, k = 1..N; w is carried as one more column
+            V = np.empty((N, 5, nz2 + 1))
+            V[:, :, :nz2] = (Bd[:, :, None, :] * self._input_mask[:, None, :, None]).reshape(
+                N, 5, nz2)
+            V[:, :, -1] = drive
+            X0 = np.zeros((5, nz2 + 1))
+            X0[:, -1] = dx0
             TW = _propagate_loop(Ad, V, X0)
         Theta = TW[:, :, :nz2]
         w = TW[:, :, -1]
