@@ -1,0 +1,61 @@
+"""Benchmark: the full graph (five node processes over DDS) on the pool square.
+
+1. Lockstep (sim time): simulated seconds per wall second of the stepping phase.
+2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
+   share it) to the receipt of the thruster command carrying that stamp, median / p99 / max,
+   and missed cycles (a command that never came, or came after the next measurement), over a
+   run of --duration seconds.
+
+Each run goes through ``bsr-launch sim --json`` on a leased ROS domain of this machine.
+Usage: python bench/graph.py [--duration 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+
+from bsr_ros.procs import DomainLease
+
+
+def _launch(domain: int, *args: str) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    res = subprocess.run([sys.executable, "-m", "bsr_ros.launcher", "sim", "--json", *args],
+                         env=env, capture_output=True, text=True, timeout=900)
+    if res.returncode != 0:
+        raise SystemExit(f"bench/graph.py: run failed: {res.stderr.strip()[-500:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])["runs"][0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="real-time run length [s]")
+    args = ap.parse_args()
+    with DomainLease() as domain:
+        lock = _launch(domain, "--trajectory", "pool_square", "--speed", "0.2")
+        # the pool square at 0.1 m/s lasts 80 s; --duration cuts it
+        rt = _launch(domain, "--trajectory", "pool_square", "--speed", "0.1", "--realtime",
+                     "--duration", str(args.duration))
+    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}")
+    print(f"{'run':<34}{'value':>12}  notes")
+    t = lock["timing"]
+    print(f"{'lockstep sim s per wall s':<34}{t['sim_per_wall']:>12.2f}  pool square 0.2 m/s, "
+          f"{lock['duration_s']:.0f} s, MSE {[round(v, 4) for v in lock['mse']]}")
+    t = rt["timing"]
+    lat = t["latency_ms"] or {}
+    print(f"{'real time: latency median [ms]':<34}{lat.get('median', float('nan')):>12.2f}"
+          f"  image stamp -> thrusters/command received")
+    print(f"{'real time: latency p99 [ms]':<34}{lat.get('p99', float('nan')):>12.2f}")
+    print(f"{'real time: latency max [ms]':<34}{lat.get('max', float('nan')):>12.2f}")
+    print(f"{'real time: missed cycles':<34}{t['missed_cycles']:>12d}  of {t['cycles']} "
+          f"({rt['duration_s']:.0f} s at 20 Hz), MSE {[round(v, 4) for v in rt['mse']]}")
+    print(f"{'real time: sim s per wall s':<34}{t['sim_per_wall']:>12.3f}")
+
+
+if __name__ == "__main__":
+    main()
