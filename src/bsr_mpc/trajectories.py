@@ -80,6 +80,10 @@ class Trajectory:
         """Return x, y, theta, u, r, du/dt, dr/dt at times ``t``."""
         raise NotImplementedError
 
+    def _segment(self, t: NDArray) -> NDArray:
+        """Index of the smooth piece each time falls in (one piece by default)."""
+        return np.zeros(np.shape(t), dtype=int)
+
     def sample(self, t: ArrayLike, p: ModelParams) -> tuple[NDArray, NDArray]:
         """Reference state and feed-forward input.
 
@@ -161,6 +165,10 @@ class Trajectory:
                         f"(r_d = {xd[i, 4]:.3f} rad/s)")
         if len(ts) > 1:
             dtau = np.abs(np.diff(tau, axis=0))
+            # a polyline's vertices are discontinuities (heading, speed) no input can follow;
+            # the increment limits apply within its segments
+            seg = self._segment(ts)
+            dtau[np.diff(seg) != 0] = 0.0
             first(np.concatenate([[False], dtau[:, 0] > p.dfu_max + tol]),
                   lambda i: f"surge force changes by {dtau[i - 1, 0]:.3f} N in one sample, more "
                             f"than the increment limit {p.dfu_max} N")
@@ -221,6 +229,9 @@ class PolylineTrajectory(Trajectory):
         self.in_pool = in_pool
         self.x0 = (np.array([pts[0, 0], pts[0, 1], head[0], 0.0, 0.0]) if x0 is None
                    else np.asarray(x0, dtype=float))
+
+    def _segment(self, t: NDArray) -> NDArray:
+        return np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
 
     def _pose_speed(self, t: NDArray):
         ts, pts = self.times, self.points
