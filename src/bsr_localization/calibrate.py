@@ -577,7 +577,11 @@ def solve_pool_pose(
     n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, np.eye(3), None, flags=method)
     best: tuple[float, NDArray, NDArray] | None = None
     for rv, tv in zip(rvecs[:n], tvecs[:n], strict=True):
+        if not (np.all(np.isfinite(rv)) and np.all(np.isfinite(tv))):
+            continue  # degenerate points (coincident, collinear)
         rv, tv = cv2.solvePnPRefineLM(obj, img, np.eye(3), None, rv.copy(), tv.copy())
+        if not (np.all(np.isfinite(rv)) and np.all(np.isfinite(tv))):
+            continue
         R_cw, _ = cv2.Rodrigues(rv)
         C = -R_cw.T @ tv.ravel()
         depth = (P - C) @ R_cw.T[:, 2]  # along the optical axis
