@@ -25,7 +25,7 @@ The corners are taken in the order ``(0, 0)``, ``(L, 0)``, ``(L, W)``, ``(0, W)`
 seen from above the order runs counter-clockwise), at height ``--corner-height-m`` above the
 pool floor. The default, 0, takes the floor corners of the empty pool: with the default camera
 (3.6 m above the floor) the rim corners lie outside the 740 x 500 image, the floor corners at
-about 85-660 px by 23-442 px. With water in the pool, give their apparent height instead
+u = 90-649 px, v = 40-436 px. With water in the pool, give their apparent height instead
 (about a quarter of the water depth, refraction lifts the floor). A CSV may instead give any
 four or more points with known pool coordinates (columns ``u,v,x,y[,z]``).
 
@@ -36,17 +36,17 @@ four or more points with known pool coordinates (columns ``u,v,x,y[,z]``).
 2. The camera model of :mod:`bsr_localization.camera` looks straight down (position, height,
    yaw only). A real mount is tilted a little, and the tilt moves every point by about
    ``(height - marker height) * tilt``: with the camera centre written as
-   ``camera.position_m``, 0.5 deg of tilt puts the localization 3.0 cm RMS (3.7 cm max) off
-   over the pool, three times the 1 cm budget. So the ``camera.*`` placement is instead the
+   ``camera.position_m``, 0.5 deg of tilt puts the localization 2.9 cm RMS off over the
+   reachable pool, three times the 1 cm budget. So the ``camera.*`` placement is instead the
    straight-down camera that best reproduces the solved camera's view of the *marker plane*
    (least squares on the pixels of a 15 x 11 grid of marker-plane points over the pool,
-   :func:`fit_nadir`): at 0.5 deg of tilt it is 2.8 mm RMS (7.2 mm max, the keystone at the
-   pool's corners) off, reported as ``nadir_rms_m`` / ``nadir_max_m``. Without tilt the fit
-   returns the PnP pose itself.
+   :func:`fit_nadir`): at 0.5 deg of tilt it is 2.6 mm RMS (6.9 mm max, the keystone towards
+   the pool's corners) off, reported as ``nadir_rms_m`` / ``nadir_max_m``. Without tilt the
+   fit returns the PnP pose itself.
 
 Four corners clicked to +-0.5 px (uniform) give, with the default camera, a mapping of the
-marker plane within 3.7 mm of the truth (20 trials; position within 2.8 mm, height 2.3 mm,
-yaw 0.06 deg), although the 6-DOF pose then shows a spurious tilt of up to 0.17 deg.
+marker plane within 4.5 mm of the truth over the reachable pool (10 trials; position within
+3.9 mm, height 1.6 mm, yaw 0.05 deg).
 
 The tool refuses (exit 1, nothing written) when the corners do not fit a camera above the pool
 (reprojection RMS above ``--max-rms-px``: a wrong order, a wrong pool size, wrong intrinsics) or
