@@ -311,8 +311,10 @@
       osqp_rho: 1.0
       # OSQP Ruiz scaling iterations (default 10; range [0, 100])
       osqp_scaling: 10
-      # OSQP solution polishing (exact active set after ADMM) (default true)
-      polish: true
+      # OSQP adaptive ADMM step size (refactors the KKT matrix when rho changes) (default true)
+      adaptive_rho: true
+      # OSQP solution polishing (exact active set after ADMM) (default false)
+      polish: false
       # OSQP time limit per solve [s] (0 = none) (default 0.0; range [0.0, 10.0])
       time_limit_s: 0.0
       # steps of the shifted previous plan after a failed solve before ramping to zero thrust (default 5; range [0, 1000])
