@@ -265,6 +265,10 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true")
     sim.add_argument("--log-dir", default=None, help="node logs (default: a temporary dir)")
     sim.add_argument("--out", default=None, help="directory for the time series CSV and figures")
+    from .launch_hw import add_host_parser, add_robot_parser
+
+    add_host_parser(sub)
+    add_robot_parser(sub)
     return ap
 
 
@@ -394,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.what == "sim":
         return launch_sim(args)
-    return 2  # pragma: no cover - argparse enforces the choices
+    return int(args.func(args))  # host / robot (bsr_ros.launch_hw)
 
 
 if __name__ == "__main__":  # pragma: no cover
