@@ -68,40 +68,56 @@ def _level(status) -> int:
     return lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv)
 
 
+def _stamp_s(stamp) -> float:
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
+def _first_error_stamp(diags: list) -> float | None:
+    """Stamp [s] of the driver's first ERROR status (its clock when it began refusing)."""
+    for d in diags:
+        if any(_level(s) == 2 for s in d.status if "thruster_driver" in s.name):
+            return _stamp_s(d.header.stamp)
+    return None
+
+
+# Every message is judged by its stamp (the sources' and the driver's clocks are this
+# machine's system clock), not by when the test's executor took it: a command published before
+# the refusal began may still be waiting in the test's queue when the ERROR is taken.
+
+
 def test_second_publisher_makes_the_driver_refuse_until_it_is_gone(ros_domain, node_procs):
     node_procs.start_node("thruster_driver", "bsr_thrusters.driver_node",
                           params={"driver.cmd_timeout_s": 0.25})
     node_procs.wait_ready("thruster_driver", timeout=30)
     with RosTestClient(ros_domain, procs=node_procs) as client:
-        cmds: list[tuple[float, list[float]]] = []
-        client.subscribe("thrusters/command", JointState,
-                         callback=lambda m: cmds.append((time.monotonic(), list(m.effort))))
+        cmds: list[tuple[float, list[float]]] = []  # (stamp [s], thrusts [N])
+        client.subscribe("thrusters/command", JointState, callback=lambda m: cmds.append(
+            (_stamp_s(m.header.stamp), list(m.effort))))
         diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
 
         node_procs.start("controller_a", [sys.executable, "-c", SOURCE, "controller_a", "1.2"])
         node_procs.wait_ready("controller_a", timeout=30)
         client.wait_for(lambda: sum(e == pytest.approx([0.3] * 4) for _, e in cmds) >= 10,
                         timeout=15, what="10 commands of the first controller (0.3 N per jet)")
+        assert _first_error_stamp(diags) is None  # one publisher: no refusal
 
         # a second controller appears: neutral, ERROR diagnostic naming the topic and count
-        n_diag = len(diags)
-        t_start = time.monotonic()
+        t_start = time.time()
         node_procs.start("controller_b", [sys.executable, "-c", SOURCE, "controller_b", "-2.0"])
         node_procs.wait_ready("controller_b", timeout=30)
-        t_ready = time.monotonic()
-        err = client.wait_for(
-            lambda: next((s for s in _driver_status(diags, n_diag) if _level(s) == 2), None),
-            timeout=10, what="an ERROR diagnostic from the driver")
-        t_err = time.monotonic()
+        t_det = client.wait_for(lambda: _first_error_stamp(diags), timeout=10,
+                                what="an ERROR diagnostic from the driver")
+        err = next(s for d in diags for s in d.status if _level(s) == 2)
         assert "2 publishers" in err.message and "/bsr/cmd/wrench" in err.message, err.message
         values = {kv.key: kv.value for kv in err.values}
         assert values["cmd_publishers"] == "2" and values["state"] == "neutral"
-        print(f"second publisher: process start -> ready {t_ready - t_start:.2f} s, "
-              f"ready -> ERROR diagnostic received {t_err - t_ready:.2f} s")
+        assert "/bsr/controller_a" in values["cmd_publisher_nodes"]
+        print(f"second publisher: process start -> refusal {t_det - t_start:.2f} s "
+              f"(interpreter start + discovery)")
 
-        t_obs = time.monotonic()
         client.spin_for(1.0)  # both controllers keep publishing at 50 Hz
-        during = [e for t, e in cmds if t >= t_obs]
+        t_end = time.time()
+        during = [e for t, e in cmds if t_det < t <= t_end]
         assert len(during) >= 25, len(during)  # each refused wrench is answered with neutral
         assert all(e == [0.0] * 4 for e in during), [e for e in during if any(e)][:3]
         # the second controller's wrench never reached the thrusters, not even while discovery
@@ -109,13 +125,15 @@ def test_second_publisher_makes_the_driver_refuse_until_it_is_gone(ros_domain, n
         assert not any(e == pytest.approx([-0.5] * 4) for _, e in cmds)
 
         # the second controller stops cleanly: the driver takes commands again
-        t_stop = time.monotonic()
+        t_stop = time.time()
         node_procs["controller_b"].stop()  # SIGINT: its publisher leaves the graph at once
-        client.wait_for(lambda: any(t > t_stop and e == pytest.approx([0.3] * 4)
-                                    for t, e in cmds), timeout=10,
-                        what="the first controller's thrust again", check_procs=False)
-        t_back = next(t for t, e in cmds if t > t_stop and e == pytest.approx([0.3] * 4))
-        print(f"second publisher SIGINT -> thrust again received: {t_back - t_stop:.3f} s")
+        t_back = client.wait_for(
+            lambda: next((t for t, e in cmds if t > t_stop and e == pytest.approx([0.3] * 4)),
+                         None), timeout=10, what="the first controller's thrust again",
+            check_procs=False)
+        print(f"second publisher SIGINT -> first thrust command stamped {t_back - t_stop:.3f} s "
+              f"later")
+        assert all(e == [0.0] * 4 for t, e in cmds if t_det < t < t_stop)
         n_diag = len(diags)
         ok = client.wait_for(
             lambda: next((s for s in _driver_status(diags, n_diag) if _level(s) == 0), None),
@@ -136,22 +154,22 @@ def test_a_silent_second_publisher_is_enough_to_refuse(ros_domain, node_procs):
         from geometry_msgs.msg import WrenchStamped
 
         cmds: list[tuple[float, list[float]]] = []
-        client.subscribe("thrusters/command", JointState,
-                         callback=lambda m: cmds.append((time.monotonic(), list(m.effort))))
+        client.subscribe("thrusters/command", JointState, callback=lambda m: cmds.append(
+            (_stamp_s(m.header.stamp), list(m.effort))))
         diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
         node_procs.start("controller_a", [sys.executable, "-c", SOURCE, "controller_a", "1.2"])
         node_procs.wait_ready("controller_a", timeout=30)
         client.wait_for(lambda: any(e == pytest.approx([0.3] * 4) for _, e in cmds),
                         timeout=15, what="the first controller's thrust")
         stray = client.publisher("cmd/wrench", WrenchStamped)  # never publishes
-        client.wait_for(lambda: any(_level(s) == 2 for s in _driver_status(diags)), timeout=10,
-                        what="an ERROR diagnostic for the silent second publisher")
-        t_obs = time.monotonic()
+        t_det = client.wait_for(lambda: _first_error_stamp(diags), timeout=10,
+                                what="an ERROR diagnostic for the silent second publisher")
         client.spin_for(0.5)
-        during = [e for t, e in cmds if t >= t_obs]
-        assert during and all(e == [0.0] * 4 for e in during)
+        t_end = time.time()
+        during = [e for t, e in cmds if t_det < t <= t_end]
+        assert len(during) >= 10 and all(e == [0.0] * 4 for e in during)
+        t_gone = time.time()
         client.node.destroy_publisher(stray)
-        t_gone = time.monotonic()
         client.wait_for(lambda: any(t > t_gone and e == pytest.approx([0.3] * 4)
                                     for t, e in cmds), timeout=10,
                         what="thrust after the stray publisher was destroyed")

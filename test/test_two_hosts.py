@@ -16,6 +16,7 @@ nodes declare, and the robot launcher on the serial backend against the MCU emul
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import os
 import re
@@ -43,6 +44,7 @@ CASE = ("--trajectory", "pool_square", "--speed", "0.2")
 HOST_ADDR, ROBOT_ADDR = "10.213.0.1", "10.213.0.2"
 
 pytestmark = pytest.mark.timeout(180)
+HAVE_CAMERA_NODE = importlib.util.find_spec("bsr_localization.camera_node") is not None
 
 
 # ----------------------------------------------------------------------------- namespaces
@@ -227,6 +229,7 @@ def test_pool_robot_config_declares_exactly_the_nodes_parameters(tmp_path):
     assert re.search(r"^\s+backend: serial$", text, re.M)
     assert re.search(r"^\s+pool_walls: true$", text, re.M)
     assert '"/**/simulator"' not in text
+    assert ('"/**/camera"' in text) == HAVE_CAMERA_NODE
 
 
 def test_pool_robot_config_check_names_what_is_wrong(tmp_path):
@@ -277,6 +280,8 @@ def test_robot_launcher_on_the_serial_backend_feeds_the_mcu_and_stops_on_sigint(
 def test_host_launcher_names_the_node_that_died(tmp_path):
     """The camera of config/pool_robot.yaml (/dev/video0) is not on a test machine: the camera
     node exits, the launcher stops the others and says which one died."""
+    if not HAVE_CAMERA_NODE:
+        pytest.skip("bsr_localization.camera_node is not in this build")
     if Path("/dev/video0").exists():
         pytest.skip("this machine has a /dev/video0")
     with DomainLease() as domain_id:
