@@ -486,3 +486,42 @@ def test_a_sigkilled_recorder_leaves_all_but_the_last_second(live_run, tmp_path)
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts == rec.counts()
     assert read_recording(repaired).complete
+
+
+# ----------------------------------------------------------------------------- Foxglove
+def test_foxglove_layout_shows_only_recorded_topics():
+    import re
+
+    doc = json.loads((REPO / "docs" / "foxglove_layout.json").read_text())
+    recorded = {t.name if t.name.startswith("/") else f"{NS}/{t.name}" for t in SUITE_TOPICS}
+
+    def leaves(node: Any) -> list[str]:
+        if isinstance(node, str):
+            return [node]
+        return leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(doc["layout"])) == sorted(doc["configById"])
+    scripts = {}
+    for node in doc["userNodes"].values():
+        src = node["sourceCode"]
+        out = re.search(r'export const output = "([^"]+)"', src).group(1)
+        inputs = json.loads(re.search(r"export const inputs = (\[[^\]]*\])", src).group(1))
+        assert out.startswith("/studio_script/") and set(inputs) <= recorded, node["name"]
+        scripts[out] = src
+    used: set[str] = set()
+    for cfg in doc["configById"].values():
+        used |= set(cfg.get("topics", {}))
+        for p in cfg.get("paths", []) + ([cfg["xAxisPath"]] if "xAxisPath" in cfg else []):
+            used.add(re.match(r"^(/[\w/]+?)(\.|$)", p["value"]).group(1))
+        if "topicToRender" in cfg:
+            used.add(cfg["topicToRender"])
+    script_topics = {u for u in used if u.startswith("/studio_script/")}
+    assert script_topics == set(scripts)
+    assert used - script_topics <= recorded
+    # the fields the plots read exist in the scripts' outputs
+    for cfg in doc["configById"].values():
+        for p in cfg.get("paths", []):
+            topic, _, fld = p["value"].partition(".")
+            if topic in scripts:
+                assert re.search(rf"\b{fld}\b", scripts[topic].split("type Output")[1]
+                                 .split(";\n")[0]), p["value"]
