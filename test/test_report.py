@@ -216,6 +216,11 @@ def test_a_cut_file_reports_what_it_holds(tmp_path, line_run):
                               "xd": run.xd[:k], "tau": run.tau[:k], "status": run.status[:k],
                               "step_s": run.step_s[:k], "slack": run.slack[:k]})
     np.testing.assert_allclose(a.row["mse"], metrics(prefix)["mse"], rtol=1e-12, atol=1e-15)
+    # --repair: the same content as a complete recording
+    assert main([str(cut), "--repair", str(tmp_path / "repaired")]) == 0
+    fixed = analyze(tmp_path / "repaired")
+    assert fixed.row["complete"] and fixed.row["mse"] == a.row["mse"]
+    assert read_recording(tmp_path / "repaired").counts() == read_recording(cut).counts()
 
 
 def test_several_recordings_give_table_4_figure_24_and_one_html_page(tmp_path, capsys):

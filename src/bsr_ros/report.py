@@ -4,6 +4,7 @@
 
     bsr-report RECORDING [RECORDING ...] [--out DIR] [--json] [--labels A B ...]
                [--duration S] [--namespace /bsr]
+    bsr-report RECORDING --repair DIR     # a killed recording as a complete one
 
 A RECORDING is what :mod:`bsr_ros.recorder` writes (a rosbag2 directory with one ``.mcap``)
 or an ``.mcap`` file (also one without footer, from a killed recorder). Nothing here needs
@@ -59,7 +60,13 @@ from bsr_model.params import ModelParams
 from bsr_sim.runner import RunResult, format_table, metrics, write_outputs
 
 from .convert import odometry_to_state, quaternion_to_yaw, stamp_to_ns
-from .recorder import METADATA_NAME, Recording, RecordingError, read_recording
+from .recorder import (
+    METADATA_NAME,
+    Recording,
+    RecordingError,
+    read_recording,
+    repair_recording,
+)
 
 __all__ = [
     "ReportError",
@@ -560,6 +567,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="tracked length after the reference start [s]")
     ap.add_argument("--namespace", default=None, help="namespace of the topics (default: the "
                     "recorder's, else /bsr)")
+    ap.add_argument("--repair", default=None, metavar="DIR",
+                    help="write the readable part of one (killed) recording as a complete "
+                    "rosbag2 directory DIR and exit")
     return ap
 
 
@@ -580,6 +590,17 @@ def _extra_lines(a: RunAnalysis) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point; returns the exit status."""
     args = _parser().parse_args(argv)
+    if args.repair:
+        if len(args.recordings) != 1:
+            print("bsr-report: --repair takes exactly one recording", file=sys.stderr)
+            return 2
+        try:
+            file = repair_recording(args.recordings[0], args.repair)
+        except RecordingError as exc:
+            print(f"bsr-report: {' '.join(str(exc).split())}", file=sys.stderr)
+            return 2
+        print(file)
+        return 0
     try:
         if args.labels is not None and len(args.labels) != len(args.recordings):
             raise ReportError(f"--labels gives {len(args.labels)} names for "
