@@ -169,10 +169,10 @@
       diagnostics_period_s: 1.0
       # process model: kinematic (unicycle, u and r random walks) or dynamic (u, r driven by the applied wrench through the identified model) (default kinematic; one of kinematic, dynamic)
       process_model: kinematic
-      # position random-walk spectral density q_p (waves, side slip) [m^2/s] (default 1e-05; range [0.0, 10.0])
-      position_noise: 1e-05
-      # heading random-walk spectral density q_theta [rad^2/s] (default 1e-05; range [0.0, 10.0])
-      yaw_noise: 1e-05
+      # position random-walk spectral density q_p (waves, side slip) [m^2/s] (default 1.0e-05; range [0.0, 10.0])
+      position_noise: 1.0e-05
+      # heading random-walk spectral density q_theta [rad^2/s] (default 1.0e-05; range [0.0, 10.0])
+      yaw_noise: 1.0e-05
       # surge acceleration white-noise spectral density q_u [m^2/s^3] (default 0.02; range [1e-12, 100.0])
       accel_noise: 0.02
       # yaw acceleration white-noise spectral density q_r [rad^2/s^3] (default 0.2; range [1e-12, 1000.0])

@@ -57,12 +57,20 @@ def _yaml_value(v: Any) -> str:
         return "true" if v else "false"
     if isinstance(v, float):
         r = repr(v)
-        return r if ("." in r or "e" in r or "inf" in r or "nan" in r) else r + ".0"
+        if "inf" in r or "nan" in r:
+            return {"inf": ".inf", "-inf": "-.inf"}.get(r, ".nan")
+        if "e" in r and "." not in r:  # YAML 1.1 (PyYAML) needs the dot: 1e-05 -> 1.0e-05
+            mant, exp = r.split("e")
+            return f"{mant}.0e{exp}"
+        return r if ("." in r or "e" in r) else r + ".0"
     if isinstance(v, int):
         return str(v)
     if isinstance(v, str):
-        return "''" if v == "" else repr(v) if any(c in v for c in ":#{}[],&*!|>'\"%@`") \
-            else v
+        import yaml
+
+        # quote whatever YAML would not read back as this very string ("0", "true", "a: b")
+        plain_ok = v != "" and yaml.safe_load(v) == v and not any(c in v for c in "#'\"")
+        return v if plain_ok else "'" + v.replace("'", "''") + "'"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_yaml_value(x) for x in v) + "]"
     raise TypeError(f"cannot render {v!r}")

@@ -393,9 +393,19 @@ def launch_sim(args: argparse.Namespace) -> int:
         mon.close()
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     args = _parser().parse_args(argv)
+    # Ctrl-C and SIGTERM stop every node cleanly, also when started as a background job
+    # (where SIGINT would otherwise be ignored) or by a supervisor
+    import signal
+
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     if args.what == "sim":
         return launch_sim(args)
     return int(args.func(args))  # host / robot (bsr_ros.launch_hw)
