@@ -211,3 +211,20 @@ def test_killing_the_controller_brings_the_thrusters_to_neutral(ros_domain, node
         assert t_neutral - t_kill <= 0.25 + 0.05, t_neutral - t_kill
         client.spin_for(0.5, check_procs=False)
         assert all(all(e == 0.0 for e in c[1]) for c in cmds if c[0] > t_neutral)
+
+
+def test_recorded_run_reports_the_same_metrics_as_the_launcher(ros_domain, tmp_path):
+    rec = tmp_path / "rec"
+    res = _launch(ros_domain, "--trajectory", "pool_line", "--duration", "5", "--json",
+                  "--record", str(rec), "--log-dir", str(tmp_path / "logs"))
+    assert res.returncode == 0, res.stderr[-3000:]
+    launched = json.loads(res.stdout.strip().splitlines()[-1])["runs"][0]
+    rep = subprocess.run([sys.executable, "-m", "bsr_ros.report", str(rec), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 0, rep.stderr
+    reported = json.loads(rep.stdout)["runs"][0]
+    np.testing.assert_allclose(reported["mse"], launched["mse"], rtol=0, atol=1e-9)
+    assert reported["max_abs_tau"] == pytest.approx(launched["max_abs_tau"], abs=1e-12)
+    # and a recording into a non-empty directory is refused up front, in one line
+    res = _launch(ros_domain, "--trajectory", "pool_line", "--record", str(rec))
+    assert res.returncode == 2 and "not an empty directory" in res.stderr

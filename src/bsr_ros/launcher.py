@@ -286,7 +286,9 @@ def launch_sim(args: argparse.Namespace) -> int:
         if not feas.ok:
             raise ConfigError(f"trajectory '{ref.name}' is infeasible: {feas.reason}")
         if args.record:
-            raise ConfigError("--record is not available in this build yet")
+            rec = Path(args.record)
+            if rec.exists() and (not rec.is_dir() or any(rec.iterdir())):
+                raise ConfigError(f"--record {rec}: exists and is not an empty directory")
         if args.duration is not None and not 0 < args.duration <= 3600:
             raise ConfigError(f"--duration must be in (0, 3600] s, got {args.duration}")
         traj_flat = load_ros_params(cfg, "trajectory_publisher")
@@ -301,7 +303,7 @@ def launch_sim(args: argparse.Namespace) -> int:
         shared["model.drag"] = args.drag
     per_node: dict[str, dict[str, Any]] = {
         "simulator": {"sim.mode": "lockstep" if lockstep else "realtime",
-                      "sim.start_observers": 1 if lockstep else 0,
+                      "sim.start_observers": (2 if args.record else 1) if lockstep else 0,
                       "sim.seed": int(args.seed),
                       # lockstep: sim time is the reference's time base, so the simulator
                       # knows when to stop; real time: the launcher stops the run once the
@@ -326,7 +328,13 @@ def launch_sim(args: argparse.Namespace) -> int:
     # command-line choices as a second parameter file with node-specific sections: a
     # "-p" override on the command line would lose against the "/**/<node>" sections of cfg
     overrides = log_dir / "launch_overrides.yaml"
-    overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n, _ in SIM_NODES}))
+    nodes = [n for n, _ in SIM_NODES]
+    if args.record:
+        per_node["recorder"] = {"record.path": str(Path(args.record).resolve()),
+                                "record.trajectory": ref.name,
+                                "record.duration_s": float(duration)}
+        nodes.append("recorder")
+    overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n in nodes}))
     mon = _Monitor()
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
@@ -336,6 +344,11 @@ def launch_sim(args: argparse.Namespace) -> int:
         # (sim.start_observers); the reference is timed on its /clock from t = 0.
         # Real time: the trajectory publisher starts last, so that the reference (timed on the
         # wall clock from the publisher's start) begins once the robot is being simulated.
+        if args.record:  # the recorder first: it must miss nothing
+            from .recorder import RECORDER_MODULE
+
+            group.start_node("recorder", RECORDER_MODULE, params_files=[cfg, overrides])
+            group.wait_ready("recorder", timeout=60.0)
         order = list(SIM_NODES) if lockstep else [n for n in SIM_NODES
                                                   if n[0] != "trajectory_publisher"] + [
             n for n in SIM_NODES if n[0] == "trajectory_publisher"]
@@ -370,7 +383,7 @@ def launch_sim(args: argparse.Namespace) -> int:
     except (ProcessDiedError, TimeoutError) as exc:
         failed = " ".join(str(exc).split())[:400]
     finally:
-        group.stop_all()
+        group.stop_all(sigint_timeout=10.0)  # the recorder writes its index on SIGINT
     try:
         if failed:
             print(f"bsr-launch: {failed}", file=sys.stderr)

@@ -221,6 +221,7 @@ class SimNode(Node):
         self._thrusts_at: float | None = None  # time.monotonic() of the last command
         # realtime: commands act from their arrival on, within the sample they arrive in
         self._rt_changes: list[tuple[float, np.ndarray]] = []
+        self._observers_at_t0 = 0  # sim/ground_truth subscribers when t_0 was last published
         self._tick_wall: float | None = None
         self._started = False
         self._start_wall = time.monotonic()
@@ -270,6 +271,8 @@ class SimNode(Node):
             max(s.yaw_rate_noise_std_radps**2, _VAR_FLOOR)]
         imu.linear_acceleration_covariance[0] = -1.0  # not measured
         self._pub_imu.publish(imu)
+        if not self._started:
+            self._observers_at_t0 = self._pub_gt.get_subscription_count()
         self._pub_gt.publish(make_odometry(stamp, self.sim.state))
         if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
             self._camera.publish(stamp, self.sim.state)
@@ -368,8 +371,10 @@ class SimNode(Node):
         if self._finished or self._error:
             return
         if not self._started:
-            if self._pub_gt.get_subscription_count() < self.run_settings.start_observers:
-                return  # an observer is still discovering us; t_0 is republished meanwhile
+            if self._observers_at_t0 < self.run_settings.start_observers:
+                # an observer was not matched yet when t_0 was last published, so it may not
+                # have the run's first state: wait for a republication it does get
+                return
             self._started = True
             self._start_timer.cancel()
             self.get_logger().info(
