@@ -248,7 +248,7 @@
 "/**/trajectory_publisher":
   ros__parameters:
     trajectory:
-      # reference trajectory (default pool_square; one of paper_line, paper_square, pool_line, pool_square, circle, figure8, waypoints)
+      # reference trajectory (default pool_square; one of paper_line, paper_square, pool_line, pool_square, circle, figure8, waypoints, excitation)
       name: pool_square
       # path speed of the pool trajectories [m/s] (the paper's cases ignore it) (default 0.2; range [0.001, 1.0])
       speed: 0.2
@@ -264,7 +264,7 @@
 "/**/controller":
   ros__parameters:
     controller:
-      # controller: improved MPC, traditional MPC or backstepping (default improved; one of improved, traditional, backstepping)
+      # controller: improved MPC, traditional MPC, backstepping, or open_loop (replays the identification excitation of trajectory 'excitation') (default improved; one of improved, traditional, backstepping, open_loop)
       type: improved
       # odometry older than this (steady clock) is stale: zero wrench [s] (default 0.25; range [0.001, 60.0])
       stale_odom_s: 0.25

@@ -589,6 +589,17 @@ class PlannedPath(Trajectory):
         self._tk = plan.model.T * np.arange(plan.states.shape[0])
         self._X = plan.states
         self._dX = np.vstack([np.diff(plan.states, axis=0) / plan.model.T, np.zeros((1, 5))])
+        self._check = plan.check
+
+    def check_feasible(self, p: ModelParams, u_cap: float | None = None,
+                       wall_margin: float | None = None) -> Any:
+        """The plan's own verification (its input, not a feed-forward derived from the path,
+        is what an open-loop run applies): limits, increments, walls, speeds for both drags."""
+        from bsr_mpc.trajectories import Feasibility
+
+        if self._check.ok:
+            return Feasibility(True)
+        return Feasibility(False, 0.0, "; ".join(self._check.reasons))
 
     def _pose_speed(self, t: NDArray):
         tc = np.clip(t, 0.0, self.duration)

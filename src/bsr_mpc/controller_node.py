@@ -90,12 +90,13 @@ __all__ = ["CONTROLLER_NODE_PARAMS", "NODE_NAME", "ControllerNode", "ControllerN
 
 NODE_NAME = "controller"
 _NS = 1_000_000_000
-CONTROLLER_TYPES = ("improved", "traditional", "backstepping")
+CONTROLLER_TYPES = ("improved", "traditional", "backstepping", "open_loop")
 
 #: Parameters of the controller node (besides mpc.*, backstepping.*, model.* and limits.*).
 CONTROLLER_NODE_PARAMS: tuple[Param, ...] = (
-    Param("controller.type", "improved", "controller: improved MPC, traditional MPC or "
-          "backstepping", kind="str", choices=CONTROLLER_TYPES),
+    Param("controller.type", "improved", "controller: improved MPC, traditional MPC, "
+          "backstepping, or open_loop (replays the identification excitation of trajectory "
+          "'excitation')", kind="str", choices=CONTROLLER_TYPES),
     Param("controller.stale_odom_s", 0.25, "odometry older than this (steady clock) is stale: "
           "zero wrench [s]", lo=1e-3, hi=60.0),
     Param("controller.diagnostics_period_s", 0.5, "period of the /diagnostics status "

@@ -41,7 +41,20 @@ POOL_WIDTH_M = 2.5  #: pool extent along y [m]
 
 TRAJECTORY_NAMES = (
     "paper_line", "paper_square", "pool_line", "pool_square", "circle", "figure8", "waypoints",
+    "excitation",
 )
+
+#: Length of the identification run of trajectory ``excitation`` [s].
+EXCITATION_DURATION_S = 120.0
+
+
+def excitation_plan():
+    """The identification run behind trajectory ``excitation`` (and controller ``open_loop``):
+    :func:`bsr_model.excitation.plan_excitation` for 120 s from the pool centre, seed 0, on the
+    default model and limits. Deterministic, so every process plans the same run."""
+    from bsr_model.excitation import plan_excitation
+
+    return plan_excitation(EXCITATION_DURATION_S, ModelParams(), seed=0)
 
 
 class TrajectoryError(ValueError):
@@ -387,6 +400,8 @@ def make_trajectory(name: str, speed: float | None = None,
     - ``pool_square``: 2.0 m square counter-clockwise from (1.0, 0.25) m, x0 = [1.0, 0.25,
       -140 deg, 0, 0] (paper Sec. 5.2); three heading changes, as in the experiment.
     - ``circle``: radius 0.8 m about the pool centre; ``figure8``: 2.4 m x 0.8 m lemniscate.
+    - ``excitation``: the planned path of the identification run (surge steps, yaw chirps,
+      inside the pool), to be flown with controller ``open_loop`` (see :func:`excitation_plan`).
     """
     if speed is not None and not (math.isfinite(speed) and 0.0 < speed <= 1.0):
         raise TrajectoryError(f"--speed must be in (0, 1] m/s, got {speed}")
@@ -408,6 +423,8 @@ def make_trajectory(name: str, speed: float | None = None,
         return _circle(v)
     if name == "figure8":
         return _figure8(v)
+    if name == "excitation":
+        return excitation_plan().reference()
     if name == "waypoints":
         if waypoints is None:
             raise TrajectoryError("trajectory 'waypoints' needs --waypoints FILE")

@@ -36,7 +36,7 @@ from bsr_mpc.trajectories import (
 
 __all__ = ["CONTROLLERS", "RunResult", "make_controller", "metrics", "run_closed_loop"]
 
-CONTROLLERS = ("improved", "traditional", "backstepping")
+CONTROLLERS = ("improved", "traditional", "backstepping", "open_loop")
 
 
 @dataclass
@@ -67,6 +67,10 @@ def make_controller(name: str, model: ModelParams, mpc: MpcSettings | None = Non
         return LtvMpc(model, mpc, incremental=False)
     if name == "backstepping":
         return Backstepping(model, backstepping)
+    if name == "open_loop":  # replays the excitation input of trajectory 'excitation'
+        from bsr_mpc.trajectories import excitation_plan
+
+        return excitation_plan().controller()
     raise ConfigError(f"unknown controller '{name}'; choose from {', '.join(CONTROLLERS)}")
 
 
