@@ -81,6 +81,9 @@ __all__ = ["DRIVER_PARAMS", "NODE_NAME", "DriverNode", "DriverSettings", "main",
 
 NODE_NAME = "thruster_driver"
 
+#: While neutral after a fault, the neutral command is published again this often [s].
+_NEUTRAL_REPEAT_S = 0.2
+
 #: Declared driver parameters.
 DRIVER_PARAMS: tuple[Param, ...] = (
     Param("driver.backend", "sim", "where the thrusts go: sim (topics only) or serial (STM32 "
@@ -190,6 +193,7 @@ class DriverNode(Node):
         self._thrusts = np.zeros(self.geometry.n)
         self._pulses = self.pwm.neutral()
         self._reason = "no command yet"
+        self._neutral_repeat_at = 0.0  # time.monotonic() of the last neutral repeat
         self._cmd_publisher_count = 0   # publishers on cmd/wrench at the last check
         self._refusing = False          # more than one publisher: every wrench refused
         self._conflict_count = 0        # publisher count named in the refusal reason
@@ -244,6 +248,7 @@ class DriverNode(Node):
                                     throttle_duration_sec=2.0)
 
     def _go_neutral(self, stamp: Any, reason: str) -> None:
+        self._neutral_repeat_at = time.monotonic()
         self._active = False
         self._reason = reason
         self._thrusts = np.zeros(self.geometry.n)
@@ -348,6 +353,14 @@ class DriverNode(Node):
         if not self._active or self._cmd_at is None:
             # keep the firmware fed with neutral
             self._send_link(self.pwm.neutral(), np.zeros(self.geometry.n))
+            # and, after a fault, repeat the neutral command now and then for whoever missed
+            # it (a late subscriber, a lossy link); its stamp is the answered one, so a
+            # lockstep simulator ignores the repeats
+            now = time.monotonic()
+            if (self._reason.startswith("neutral:") and self._last_stamp_ns is not None
+                    and now - self._neutral_repeat_at >= _NEUTRAL_REPEAT_S):
+                self._neutral_repeat_at = now
+                self._emit(self._latest_stamp(), self._thrusts, self._pulses, np.zeros(2))
             return
         age = time.monotonic() - self._cmd_at
         if age <= self.settings.cmd_timeout_s:
