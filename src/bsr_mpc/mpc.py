@@ -297,14 +297,14 @@ def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray
     tril = _tril(N)
 
     def first_order(a: NDArray, v: NDArray, x0: float) -> NDArray:
-        lg = np.cumsum(np.log(a))
-        d = lg[:, None] - lg[None, :]
-        np.minimum(d, 700.0, out=d)
-        K = np.exp(d)
+        # K[k, i] = prod_{m=i+1..k} a_m = E_k / E_i with E_k = prod_{m<=k} a_m; over 25 steps
+        # E stays within about 1e-32 .. 1e7 (yaw decays by 0.054 per step), far inside float64
+        E = np.cumprod(a)
+        K = np.multiply.outer(E, 1.0 / E)
         K *= tril
         out = K @ v
         if x0 != 0.0:
-            out[:, -1] += np.exp(lg) * x0
+            out[:, -1] += E * x0
         return out
 
     # defects of the shooting nodes: F(xbar_k) - xbar_{k+1}; the last node's successor is
@@ -658,7 +658,9 @@ class LtvMpc:
             taus = self.tau_prev + np.cumsum(dz, axis=0)
         else:
             taus = dz.copy()
-        plan = np.vstack([taus, np.tile(taus[-1], (N - M, 1))])
+        plan = np.empty((N, 2))
+        plan[:M] = taus
+        plan[M:] = taus[-1]
         tau_raw = plan[0]
         tau = self._project(tau_raw, self.tau_prev)
         clipped = bool(np.any(np.abs(tau - tau_raw) > 1e-12))
