@@ -82,6 +82,7 @@ from .camera import (
     CameraModel,
     CameraSettings,
 )
+from .detection import as_mono8
 
 __all__ = [
     "CalibrationError",
@@ -145,19 +146,6 @@ def _pattern(pattern: Sequence[int]) -> tuple[int, int]:
     return int(pattern[0]), int(pattern[1])
 
 
-def _gray(image: NDArray) -> NDArray:
-    img = np.asarray(image)
-    if img.dtype != np.uint8:
-        raise ValueError(f"image must be uint8, got {img.dtype}")
-    if img.ndim == 2:
-        return img
-    if img.ndim == 3 and img.shape[2] == 3:
-        return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    if img.ndim == 3 and img.shape[2] == 1:
-        return img[:, :, 0]
-    raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {img.shape}")
-
-
 def find_board_corners(image: NDArray, pattern: tuple[int, int]) -> NDArray | None:
     """Checkerboard inner corners refined to sub-pixel precision.
 
@@ -178,7 +166,7 @@ def find_board_corners(image: NDArray, pattern: tuple[int, int]) -> NDArray | No
         Corner pixels ``(u, v)`` in ``findChessboardCorners`` order; ``None`` if the board was
         not found.
     """
-    gray = _gray(image)
+    gray = as_mono8(image)
     cols, rows = _pattern(pattern)
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     found, corners = cv2.findChessboardCorners(gray, (cols, rows), None, flags)
@@ -276,7 +264,7 @@ def calibrate_intrinsics(
     size: tuple[int, int] | None = None
     obj_pts, img_pts, used, rejected = [], [], [], []
     for img, name in zip(images, names, strict=True):
-        gray = _gray(img)
+        gray = as_mono8(img)
         here = (int(gray.shape[1]), int(gray.shape[0]))
         if size is None:
             size = here
