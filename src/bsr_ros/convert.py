@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,8 @@ from numpy.typing import ArrayLike
 
 __all__ = [
     "DIAG_LEVELS",
+    "ControllerStep",
+    "controller_step",
     "make_diagnostic_array",
     "make_diagnostic_status",
     "make_odometry",
@@ -277,3 +280,46 @@ def make_diagnostic_array(stamp: Any, statuses: Sequence[Any]) -> Any:
     arr.header.stamp = to_stamp(stamp)
     arr.status = list(statuses)
     return arr
+
+
+@dataclass(frozen=True)
+class ControllerStep:
+    """What the controller's per-odometry diagnostic says about one step.
+
+    Attributes
+    ----------
+    stamp_ns : int
+        Stamp of the odometry the step answered [ns].
+    solver_status : str or None
+        OSQP status (``"solved"`` ...), ``"analytic"`` / ``"open_loop"``, or None (zero wrench).
+    compute_ms : float or None
+        Wall time of the controller step [ms].
+    slack : float or None
+        The MPC's slack.
+    values : dict
+        All key/value pairs of the status.
+    """
+
+    stamp_ns: int
+    solver_status: str | None
+    compute_ms: float | None
+    slack: float | None
+    values: dict[str, str]
+
+
+def controller_step(status: Any) -> ControllerStep | None:
+    """Parse a ``diagnostic_msgs/DiagnosticStatus`` of the controller's per-step kind.
+
+    Returns None for any other status (another node's, or the controller's periodic summary,
+    which carries no ``stamp_ns``) and for malformed values.
+    """
+    if "controller" not in status.name:
+        return None
+    vals = {kv.key: kv.value for kv in status.values}
+    try:
+        k = int(vals["stamp_ns"])
+        cm = float(vals["compute_ms"]) if "compute_ms" in vals else None
+        sl = float(vals["slack"]) if "slack" in vals else None
+    except (KeyError, ValueError):
+        return None
+    return ControllerStep(k, vals.get("solver_status"), cm, sl, vals)

@@ -168,26 +168,20 @@ class _Monitor:
             self.ref_start_ns = self._ns(msg.header.stamp)
 
     def _on_diag(self, msg: Any) -> None:
+        from .convert import controller_step
+
         for st in msg.status:
-            if "controller" not in st.name:
-                continue
-            vals = {kv.key: kv.value for kv in st.values}
-            if "stamp_ns" not in vals:
-                continue
-            try:
-                k = int(vals["stamp_ns"])
-            except ValueError:
+            step = controller_step(st)
+            if step is None:
                 continue
             with self.lock:
-                if "solver_status" in vals:
-                    self.status[k] = vals["solver_status"]
-                try:
-                    if "compute_ms" in vals:
-                        self.step_ms[k] = float(vals["compute_ms"])
-                    if "slack" in vals:
-                        self.slack[k] = float(vals["slack"])
-                except ValueError:
-                    pass
+                k = step.stamp_ns
+                if step.solver_status is not None:
+                    self.status[k] = step.solver_status
+                if step.compute_ms is not None:
+                    self.step_ms[k] = step.compute_ms
+                if step.slack is not None:
+                    self.slack[k] = step.slack
 
     def reached(self, t_rel_s: float) -> bool:
         """True once a ground-truth sample at ``t_rel_s`` after the reference start came."""

@@ -59,7 +59,7 @@ from bsr_model.config import ConfigError
 from bsr_model.params import ModelParams
 from bsr_sim.runner import RunResult, format_table, metrics, write_outputs
 
-from .convert import odometry_to_state, quaternion_to_yaw, stamp_to_ns
+from .convert import controller_step, odometry_to_state, quaternion_to_yaw, stamp_to_ns
 from .recorder import (
     METADATA_NAME,
     Recording,
@@ -241,25 +241,17 @@ def analyze_recording(rec: Recording, *, label: str | None = None,
         for st in m.message.status:
             if "localization" in st.name:
                 loc_values = {kv.key: kv.value for kv in st.values}
-            if "controller" not in st.name:
+            step = controller_step(st)
+            if step is None:
                 continue
-            vals = {kv.key: kv.value for kv in st.values}
-            if "stamp_ns" not in vals:
-                continue
-            try:
-                k = int(vals["stamp_ns"])
-            except ValueError:
-                continue
-            controller = controller or vals.get("controller", "")
-            if "solver_status" in vals:
-                status[k] = vals["solver_status"]
-            try:
-                if "compute_ms" in vals:
-                    step_ms[k] = float(vals["compute_ms"])
-                if "slack" in vals:
-                    slack[k] = float(vals["slack"])
-            except ValueError:
-                pass
+            k = step.stamp_ns
+            controller = controller or step.values.get("controller", "")
+            if step.solver_status is not None:
+                status[k] = step.solver_status
+            if step.compute_ms is not None:
+                step_ms[k] = step.compute_ms
+            if step.slack is not None:
+                slack[k] = step.slack
 
     # the tracked window [start, start + duration)
     if duration is None:
