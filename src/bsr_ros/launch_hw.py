@@ -241,6 +241,30 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                         "discovery LOCALHOST unless ROS_AUTOMATIC_DISCOVERY_RANGE is set")
     p.add_argument("--drag", choices=("literal", "fossen"), default=None)
     p.add_argument("--log-dir", default=None, help="node logs (default: a temporary dir)")
+    p.add_argument("--record", default=None, metavar="PATH",
+                   help="record every suite topic seen on the domain (MCAP, rosbag2 layout; "
+                        "an empty or new directory)")
+
+
+def _with_recorder(args: argparse.Namespace, nodes: list[tuple[str, str]],
+                   per_node: dict[str, dict[str, Any]], shared: Mapping[str, Any],
+                   ref: Any) -> list[tuple[str, str]]:
+    """With ``--record``: the recorder as the first node (so it misses nothing)."""
+    if not getattr(args, "record", None):
+        return nodes
+    from .recorder import RECORDER_MODULE
+
+    per_node["recorder"] = {**shared, "record.path": str(Path(args.record).resolve()),
+                            "record.trajectory": ref.name if ref is not None else ""}
+    return [("recorder", RECORDER_MODULE), *nodes]
+
+
+def _check_record_path(args: argparse.Namespace) -> None:
+    rec = getattr(args, "record", None)
+    if rec:
+        path = Path(rec)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise ConfigError(f"--record {path}: exists and is not an empty directory")
 
 
 def _add_trajectory(p: argparse.ArgumentParser, default: str | None) -> None:
@@ -320,7 +344,7 @@ def _stop_all(group: ProcessGroup) -> None:
     except ValueError:  # not the main thread
         old = {}
     try:
-        group.stop_all()
+        group.stop_all(sigint_timeout=10.0)  # a recorder writes its index on SIGINT
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
@@ -394,6 +418,7 @@ def launch_host(args: argparse.Namespace) -> int:
         ref = _trajectory(args, Path(args.config) if args.config else
                           _default_config(args.sim_robot), required=False)
         env, cfg, log_dir = _prepare(args, "host")
+        _check_record_path(args)
         nodes = list(HOST_NODES)
         if not (args.sim_robot or args.no_camera):
             if importlib.util.find_spec(CAMERA_NODE[1]) is None:
@@ -415,6 +440,7 @@ def launch_host(args: argparse.Namespace) -> int:
         if args.waypoints:
             per_node["trajectory_publisher"]["trajectory.waypoints"] = str(
                 Path(args.waypoints).resolve())
+    nodes = _with_recorder(args, nodes, per_node, shared, ref)
     overrides = _write_overrides(log_dir, per_node)
     clock = " on the simulator's /clock" if lockstep else ""
     return _supervise("host", nodes, env, cfg, overrides, log_dir, clock)
@@ -480,9 +506,17 @@ def launch_robot(args: argparse.Namespace) -> int:
     if args.serial_port:
         per_node["thruster_driver"]["serial.port"] = args.serial_port
     if not args.sim_robot:
+        try:
+            _check_record_path(args)
+        except ConfigError as exc:
+            _say(_one_line(exc))
+            return 2
+        nodes = _with_recorder(args, list(ROBOT_NODES), per_node, shared, ref)
         overrides = _write_overrides(log_dir, per_node)
-        return _supervise("robot", ROBOT_NODES, env, cfg, overrides, log_dir,
-                          " (serial backend)")
+        return _supervise("robot", nodes, env, cfg, overrides, log_dir, " (serial backend)")
+    if getattr(args, "record", None):
+        _say("--record with --sim-robot: record on the host side (bsr-launch host --record)")
+        return 2
     traj_flat = load_ros_params(cfg, "trajectory_publisher")
     delay = float(traj_flat.get("trajectory.start_delay_s", 1.0))
     duration = args.duration if args.duration is not None else ref.duration
