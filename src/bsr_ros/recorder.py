@@ -153,7 +153,7 @@ RECORDER_PARAMS: tuple[Param, ...] = (
           choices=("zstd", "lz4", "none")),
     Param("record.chunk_size_bytes", 1 << 20, "a chunk is closed once it holds this many "
           "uncompressed bytes [B]", kind="int", lo=4096, hi=1 << 28),
-    Param("record.flush_period_s", 0.5, "chunks are closed and written to the file at least "
+    Param("record.flush_period_s", 0.25, "chunks are closed and written to the file at least "
           "this often: the most a killed recorder loses [s]", lo=0.02, hi=10.0),
     Param("record.fsync", True, "fsync the file after each periodic flush (survives a power "
           "cut, not only a killed process)", kind="bool"),
@@ -201,7 +201,7 @@ class RecorderSettings:
     camera_images: bool = False
     compression: str = "zstd"
     chunk_size_bytes: int = 1 << 20
-    flush_period_s: float = 0.5
+    flush_period_s: float = 0.25
     fsync: bool = True
     queue_depth: int = 1000
     max_queue_mb: float = 256.0
