@@ -30,7 +30,14 @@ from bsr_model.config import ConfigError, load_ros_params
 from bsr_model.params import ModelParams
 from bsr_mpc.mpc import MpcSettings
 from bsr_mpc.trajectories import TRAJECTORY_NAMES, TrajectoryError, make_trajectory
-from bsr_sim.runner import CONTROLLERS, RunResult, format_table, metrics, write_outputs
+from bsr_sim.runner import (
+    CONTROLLERS,
+    RunResult,
+    format_table,
+    metrics,
+    run_from_stamps,
+    write_outputs,
+)
 
 from .procs import ProcessDiedError, ProcessGroup, single_thread_math_env
 
@@ -213,25 +220,9 @@ def _run_result(mon: _Monitor, ref: Any, model: ModelParams, controller: str,
     with mon.lock:
         if mon.ref_start_ns is None:
             raise RuntimeError("no reference/trajectory was received")
-        start = mon.ref_start_ns
-        end_ns = round(duration * 1e9)
-        ks = sorted(k for k in mon.gt if 0 <= k - start < end_ns)
-        t = np.array([(k - start) * 1e-9 for k in ks])
-        x = np.array([mon.gt[k] for k in ks]) if ks else np.zeros((0, 5))
-        tau = np.array([mon.wrench.get(k, np.full(2, np.nan)) for k in ks]) \
-            if ks else np.zeros((0, 2))
-        status = [mon.status.get(k, "unknown") for k in ks]
-        step_s = np.array([mon.step_ms.get(k, 0.0) * 1e-3 for k in ks])
-        slack = np.array([mon.slack.get(k, 0.0) for k in ks])
-    if len(t):
-        xd, _ = ref.sample(t, model)
-        # unwrap the measured heading next to the reference's
-        x[:, 2] = xd[:, 2] + (x[:, 2] - xd[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        tau = np.where(np.isfinite(tau), tau, 0.0)
-    else:
-        xd = np.zeros((0, 5))
-    return RunResult(controller, ref.name, model.drag, t, x, xd, tau, status, step_s, slack,
-                     False, "", model)
+        return run_from_stamps(dict(mon.gt), dict(mon.wrench), dict(mon.status),
+                               dict(mon.step_ms), dict(mon.slack), mon.ref_start_ns, duration,
+                               lambda t: ref.sample(t, model)[0], model, controller, ref.name)
 
 
 def _overrides_yaml(per_node: dict[str, dict[str, Any]]) -> str:

@@ -57,7 +57,14 @@ from numpy.typing import NDArray
 
 from bsr_model.config import ConfigError
 from bsr_model.params import ModelParams
-from bsr_sim.runner import RunResult, format_table, metrics, write_outputs
+from bsr_sim.runner import (
+    RunResult,
+    format_table,
+    metrics,
+    run_from_stamps,
+    window_stamps,
+    write_outputs,
+)
 
 from .convert import controller_step, odometry_to_state, quaternion_to_yaw, stamp_to_ns
 from .recorder import (
@@ -264,23 +271,10 @@ def analyze_recording(rec: Recording, *, label: str | None = None,
     if not (math.isfinite(duration) and duration > 0):
         raise ReportError(f"'{where}': no sample after the reference start (duration "
                           f"{duration} s)")
-    end_ns = round(duration * 1e9)
-    ks = sorted(k for k in gt if 0 <= k - start < end_ns)
-    t = np.array([(k - start) * 1e-9 for k in ks])
-    x = np.array([gt[k] for k in ks]) if ks else np.zeros((0, 5))
-    tau = np.array([wrench.get(k, np.full(2, np.nan)) for k in ks]) if ks else np.zeros((0, 2))
-    sts = [status.get(k, "unknown") for k in ks]
-    step_s = np.array([step_ms.get(k, 0.0) * 1e-3 for k in ks])
-    sl = np.array([slack.get(k, 0.0) for k in ks])
-    if len(t):
-        xd = _sample_reference(ref_t, ref_x, t)
-        x[:, 2] = xd[:, 2] + (x[:, 2] - xd[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        tau = np.where(np.isfinite(tau), tau, 0.0)
-    else:
-        xd = np.zeros((0, 5))
     trajectory = meta.get("trajectory") or "reference"
-    run = RunResult(controller or "unknown", trajectory, model.drag, t, x, xd, tau, sts, step_s,
-                    sl, False, "", model)
+    run = run_from_stamps(gt, wrench, status, step_ms, slack, start, duration,
+                          lambda t: _sample_reference(ref_t, ref_x, t), model,
+                          controller or "unknown", trajectory)
     row = metrics(run)
 
     # camera fixes against the ground truth at the same stamps (as bsr-launch does)
@@ -308,7 +302,7 @@ def analyze_recording(rec: Recording, *, label: str | None = None,
     info_pub: dict[int, int] = {}
     for m in rec.on(_topic(ns, "camera/camera_info")):
         info_pub.setdefault(stamp_to_ns(m.message.header.stamp), m.publish_time_ns)
-    window = set(ks)
+    window = set(window_stamps(gt, start, duration))
     first_cmd: dict[int, Any] = {}
     for m in rec.on(_topic(ns, "thrusters/command")):
         first_cmd.setdefault(stamp_to_ns(m.message.header.stamp), m)

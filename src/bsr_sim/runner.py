@@ -134,6 +134,40 @@ def run_closed_loop(reference: Trajectory, controller: Any, model: ModelParams,
                      diverged, reason, model)
 
 
+def window_stamps(stamps: Any, start_ns: int, duration: float) -> list[int]:
+    """The stamps [ns] inside the tracked window ``[start_ns, start_ns + duration)``, sorted."""
+    end_ns = round(duration * 1e9)
+    return sorted(k for k in stamps if 0 <= k - start_ns < end_ns)
+
+
+def run_from_stamps(gt: dict[int, NDArray], wrench: dict[int, NDArray], status: dict[int, str],
+                    step_ms: dict[int, float], slack: dict[int, float], start_ns: int,
+                    duration: float, sample_reference: Any, model: ModelParams,
+                    controller: str, trajectory: str) -> RunResult:
+    """A :class:`RunResult` from logged samples keyed by stamp [ns] (a live graph or a recording).
+
+    The tracked window is ``[start_ns, start_ns + duration)``; each ground-truth state is paired
+    with the wrench, solver status, step time and slack logged for the same stamp (missing:
+    zero wrench, ``"unknown"``), and with ``sample_reference(t)`` -> reference states (n, 5) at
+    ``t = stamp - start`` [s]. The measured heading is unwrapped next to the reference's.
+    """
+    ks = window_stamps(gt, start_ns, duration)
+    t = np.array([(k - start_ns) * 1e-9 for k in ks])
+    x = np.array([gt[k] for k in ks]) if ks else np.zeros((0, 5))
+    tau = np.array([wrench.get(k, np.full(2, np.nan)) for k in ks]) if ks else np.zeros((0, 2))
+    sts = [status.get(k, "unknown") for k in ks]
+    step_s = np.array([step_ms.get(k, 0.0) * 1e-3 for k in ks])
+    sl = np.array([slack.get(k, 0.0) for k in ks])
+    if len(t):
+        xd = sample_reference(t)
+        x[:, 2] = xd[:, 2] + wrap_angle(x[:, 2] - xd[:, 2])
+        tau = np.where(np.isfinite(tau), tau, 0.0)
+    else:
+        xd = np.zeros((0, 5))
+    return RunResult(controller, trajectory, model.drag, t, x, xd, tau, sts, step_s, sl,
+                     False, "", model)
+
+
 def metrics(run: RunResult) -> dict[str, Any]:
     """The DESIGN.md metrics of one run (MSE in m^2, m^2, rad^2)."""
     p = run.model
