@@ -214,8 +214,8 @@
       pool_length: 3.5
       # pool extent along y [m] (default 2.5; range [0.1, 1000.0])
       pool_width: 2.5
-      # wall constraints on every n-th predicted step (and the last) (default 2; range [1, 100])
-      wall_stride: 2
+      # soft state constraints (speed cap, walls) on every n-th predicted step (and the last) (default 2; range [1, 100])
+      constraint_stride: 2
       # distance kept between the robot centre and the walls [m] (default 0.05; range [0.0, 10.0])
       wall_margin: 0.05
       # position violation per slack unit [m] (default 0.01; range [1e-06, 1.0])
@@ -228,8 +228,8 @@
       eps_rel: 0.001
       # OSQP initial ADMM step size rho (default 1.0; range [1e-06, 1000000.0])
       osqp_rho: 1.0
-      # OSQP Ruiz scaling iterations (default 10; range [0, 100])
-      osqp_scaling: 10
+      # OSQP Ruiz scaling iterations (each P/A update re-runs them) (default 5; range [0, 100])
+      osqp_scaling: 5
       # OSQP adaptive ADMM step size (refactors the KKT matrix when rho changes) (default true)
       adaptive_rho: true
       # OSQP solution polishing (exact active set after ADMM) (default false)

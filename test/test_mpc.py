@@ -39,7 +39,8 @@ def test_qp_matches_an_independent_sparse_formulation_solved_by_clarabel():
         Ad, Bd = discretize_zoh_expm(xd[k], p)
         cons.append(dx[k + 1] == Ad @ dx[k] + Bd @ (tk - taud[k]))
         cost += cp.sum_squares(cp.multiply(np.sqrt(s.q), dx[k + 1]))
-        cons += [cp.abs(xd[k + 1, 3] + dx[k + 1, 3]) <= s.u_cap + s.slack_speed_scale * eps]
+        if (k + 1) % s.constraint_stride == 0 or k == N - 1:  # the documented stride
+            cons += [cp.abs(xd[k + 1, 3] + dx[k + 1, 3]) <= s.u_cap + s.slack_speed_scale * eps]
     for j in range(M):
         cost += cp.sum_squares(cp.multiply(np.sqrt(s.r), du[j]))
         cons += [cp.abs(du[j]) <= np.array(p.dtau_max), cp.abs(taus[j]) <= np.array(p.tau_max)]

@@ -38,10 +38,16 @@ zero; here it softens the *state* constraints, which keeps the QP feasible from 
 
 * the surge-speed cap ``|u_k| <= u_cap + s_u eps`` (inside the literal model's envelope,
   whose drag vanishes near 1.0 m/s), and
-* optionally the pool walls ``m - s_w eps <= x_k <= L - m + s_w eps`` (likewise for y), on
-  every ``wall_stride``-th predicted step and the last. ``m`` (``wall_margin``, 5 cm) bounds the
-  robot's *centre*; the hull's clearance is not modelled (the paper's own start of the square
-  experiment has the centre 0.25 m from a wall, heading towards it).
+* optionally the pool walls ``m - s_w eps <= x_k <= L - m + s_w eps`` (likewise for y).
+  ``m`` (``wall_margin``, 5 cm) bounds the robot's *centre*; the hull's clearance is not
+  modelled (the paper's own start of the square experiment has the centre 0.25 m from a wall,
+  heading towards it).
+
+Both are imposed on every ``constraint_stride``-th predicted step and the last (default 2: 13
+of the 25 steps), which takes 24 rows off the QP (139 instead of 163): a cheaper KKT
+factorization and fewer ADMM iterations. The skipped steps are not bounded themselves; the
+position moves at most ``T u_cap`` = 4.3 cm between neighbours, inside the 5 cm wall margin, and
+the closed-loop tests check that the robot stays in the pool and under the speed cap.
 
 ``eps`` is dimensionless: one unit is ``s_u`` = 1 cm/s of speed or ``s_w`` = 1 cm of position, so
 with rho = 10 a 1 cm/s violation costs as much as a 3 m position error held for one sample, and
@@ -109,7 +115,8 @@ MPC_PARAMS: tuple[Param, ...] = (
           kind="bool"),
     Param("mpc.pool_length", POOL_LENGTH_M, "pool extent along x [m]", lo=0.1, hi=1000.0),
     Param("mpc.pool_width", POOL_WIDTH_M, "pool extent along y [m]", lo=0.1, hi=1000.0),
-    Param("mpc.wall_stride", 2, "wall constraints on every n-th predicted step (and the last)",
+    Param("mpc.constraint_stride", 2, "soft state constraints (speed cap, walls) on every n-th "
+          "predicted step (and the last)",
           kind="int", lo=1, hi=100),
     Param("mpc.wall_margin", 0.05, "distance kept between the robot centre and the walls [m]",
           lo=0.0, hi=10.0),
@@ -118,7 +125,7 @@ MPC_PARAMS: tuple[Param, ...] = (
     Param("mpc.eps_abs", 1e-3, "OSQP absolute tolerance", lo=1e-12, hi=1.0),
     Param("mpc.eps_rel", 1e-3, "OSQP relative tolerance", lo=0.0, hi=1.0),
     Param("mpc.osqp_rho", 1.0, "OSQP initial ADMM step size rho", lo=1e-6, hi=1e6),
-    Param("mpc.osqp_scaling", 10, "OSQP Ruiz scaling iterations",
+    Param("mpc.osqp_scaling", 5, "OSQP Ruiz scaling iterations (each P/A update re-runs them)",
           kind="int", lo=0, hi=100),
     Param("mpc.adaptive_rho", True, "OSQP adaptive ADMM step size (refactors the KKT matrix "
           "when rho changes)", kind="bool"),
@@ -147,14 +154,14 @@ class MpcSettings:
     pool_walls: bool = False
     pool_length: float = POOL_LENGTH_M
     pool_width: float = POOL_WIDTH_M
-    wall_stride: int = 2
+    constraint_stride: int = 2
     wall_margin: float = 0.05
     slack_wall_scale: float = 0.01
     max_iter: int = 1000
     eps_abs: float = 1e-3
     eps_rel: float = 1e-3
     osqp_rho: float = 1.0
-    osqp_scaling: int = 10
+    osqp_scaling: int = 5
     adaptive_rho: bool = True
     polish: bool = False
     time_limit_s: float = 0.0
@@ -256,10 +263,18 @@ def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray
     """
     T = p.T
     th, u, r = lin_pts[:, 2], lin_pts[:, 3], lin_pts[:, 4]
-    alpha = (p.b2 + 2.0 * p.b3_eff * np.abs(u)) / p.b1
-    beta = (p.a2 + 2.0 * p.a3_eff * np.abs(r)) / p.a1
-    ea, pa1, pa2, _ = phi_functions(alpha, T)
-    eb, pb1, pb2, pb3 = phi_functions(beta, T)
+    N = lin_pts.shape[0]
+    ab = np.empty(2 * N)
+    np.abs(u, out=ab[:N])
+    np.abs(r, out=ab[N:])
+    au, ar = ab[:N].copy(), ab[N:].copy()  # |u|, |r|
+    ab[:N] *= 2.0 * p.b3_eff / p.b1
+    ab[:N] += p.b2 / p.b1
+    ab[N:] *= 2.0 * p.a3_eff / p.a1
+    ab[N:] += p.a2 / p.a1
+    e_, f1, f2, f3 = phi_functions(ab, T)  # surge (alpha) and yaw (beta) rates in one call
+    ea, pa1, pa2 = e_[:N], f1[:N], f2[:N]
+    eb, pb1, pb2, pb3 = e_[N:], f1[N:], f2[N:], f3[N:]
     c, s = np.cos(th), np.sin(th)
     us, uc = u * s, u * c
     # Bd entries (Fu column: rows 0, 1, 3; Fr column: rows 0, 1, 2, 4)
@@ -267,8 +282,8 @@ def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray
     b0r, b1r, b2r, b4r = -us * pb3 / p.a1, uc * pb3 / p.a1, pb2 / p.a1, pb1 / p.a1
     nxt = None
     if with_next:
-        gu = (tau_nom[:, 0] - (p.b2 * u + p.b3_eff * u * np.abs(u))) / p.b1
-        gr = (tau_nom[:, 1] - (p.a2 * r + p.a3_eff * r * np.abs(r))) / p.a1
+        gu = (tau_nom[:, 0] - (p.b2 + p.b3_eff * au) * u) / p.b1
+        gr = (tau_nom[:, 1] - (p.a2 + p.a3_eff * ar) * r) / p.a1
         hT2 = 0.5 * T * T
         nxt = lin_pts.copy()
         nxt[:, 0] += T * uc - us * hT2 * r + c * pa2 * gu - us * pb3 * gr
@@ -277,7 +292,7 @@ def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray
         nxt[:, 3] += pa1 * gu
         nxt[:, 4] += pb1 * gr
     mu, mr = masks
-    N, C = mu.shape[0], mu.shape[1] + 1
+    C = mu.shape[1] + 1
     ou, orr = off[:, 0], off[:, 1]
 
     def inject(bu: NDArray | None, br: NDArray | None, extra: NDArray | None) -> NDArray:
@@ -371,6 +386,8 @@ class LtvMpc:
         self.nz = 2 * self.M + 1
         self._tau_max = np.array(model.tau_max)
         self._dtau_max = np.array(model.dtau_max)
+        self._lims = [float(v) for v in self._tau_max]
+        self._dlims = [float(v) for v in self._dtau_max]
         self._qdiag = np.tile(np.array(s.q), self.N)
         self._tm_tile = np.tile(self._tau_max, self.M)
         # which decision pairs j drive the input at step k: all j <= min(k, Nc-1) for
@@ -382,9 +399,10 @@ class LtvMpc:
         mr = np.zeros((self.N, 2 * self.M))
         mu[:, 0::2] = self._input_mask
         mr[:, 1::2] = self._input_mask
-        self._masks = (mu, mr)
-        # decision variables are scaled to about [-1, 1]: z = D zhat
+        # decision variables are scaled to about [-1, 1]: z = D zhat; the fused ZOH path
+        # takes the scaling in its input masks (the Euler path scales Theta afterwards)
         self._dvec = np.tile(self._dtau_max if incremental else self._tau_max, self.M)
+        self._masks = (mu * self._dvec, mr * self._dvec)
         self._rdiag = np.tile(np.array(s.r), self.M) * self._dvec**2
         self._build_structure()
         self.reset()
@@ -401,14 +419,18 @@ class LtvMpc:
         if self.incremental:
             rows.append(np.hstack([S, np.zeros((2 * M, 1))]))
         self._n_fixed = sum(r.shape[0] for r in rows)
-        # (c) speed cap: two one-sided rows per predicted step; (d) walls: four rows per
-        # constrained step. The predicted state k+1 depends on the decision pairs
-        # j <= min(k, Nc-1) only (causality), which fixes the sparsity pattern.
+        # (c) speed cap: two one-sided rows per constrained step; (d) walls: four rows per
+        # constrained step (every constraint_stride-th step and the last). The predicted
+        # state k+1 depends on the decision pairs j <= min(k, Nc-1) only (causality), which
+        # fixes the sparsity pattern.
         ks = np.arange(N)
-        wk = np.unique(np.concatenate([ks[self.s.wall_stride - 1:: self.s.wall_stride],
+        stride = self.s.constraint_stride
+        wk = np.unique(np.concatenate([ks[stride - 1:: stride],
                                        [N - 1]]))
         self._wall_k = wk if self.s.pool_walls else np.zeros(0, dtype=int)
-        soft_k = np.concatenate([ks, ks] + [self._wall_k] * 4)
+        self._cap_k = wk
+        nc_ = wk.size
+        soft_k = np.concatenate([wk, wk] + [self._wall_k] * 4)
         n_soft = soft_k.size
         ncols = 2 * (np.minimum(soft_k, M - 1) + 1)
         pattern_soft = np.zeros((n_soft, nz), dtype=bool)
@@ -428,13 +450,17 @@ class LtvMpc:
         self._A_idx = np.nonzero(pattern.T)
         Pmask = np.triu(np.ones((nz, nz), dtype=bool))
         self._P_idx = np.nonzero(Pmask.T)
+        # flat (row-major) positions of the CSC data in the dense matrices
+        self._P_flat = self._P_idx[1] * nz + self._P_idx[0]
+        self._A_flat = self._A_idx[1] * nz + self._A_idx[0]
+        self._hdiag = np.arange(2 * M) * (2 * M + 1)
         self._Adense = np.zeros((self._m, nz))
         self._Adense[: fixed.shape[0]] = fixed
         self._Adense[-1, -1] = 1.0
         # soft rows' slack column coefficients
         su, sw = self.s.slack_speed_scale, self.s.slack_wall_scale
         nw = self._wall_k.size
-        eps_col = [-su] * N + [su] * N + [-sw] * nw + [sw] * nw + [-sw] * nw + [sw] * nw
+        eps_col = [-su] * nc_ + [su] * nc_ + [-sw] * nw + [sw] * nw + [-sw] * nw + [sw] * nw
         self._eps_col = np.array(eps_col)
         r0, r1 = fixed.shape[0], fixed.shape[0] + n_soft
         self._soft = slice(r0, r1)
@@ -469,16 +495,17 @@ class LtvMpc:
     # ------------------------------------------------------------------ helpers
     def _project(self, tau: NDArray, prev: NDArray | None) -> NDArray:
         """Project onto the exact limits (and the increment limits around ``prev``)."""
-        out = np.empty(2)
+        vals = tau.tolist()
+        prevs = prev.tolist() if prev is not None and self.incremental else None
         for i in range(2):
-            lim = float(self._tau_max[i])
-            v = min(max(float(tau[i]), -lim), lim)
-            if prev is not None and self.incremental:
-                d = float(self._dtau_max[i])
-                v = min(max(v, float(prev[i]) - d), float(prev[i]) + d)
+            lim = self._lims[i]
+            v = min(max(vals[i], -lim), lim)
+            if prevs is not None:
+                d = self._dlims[i]
+                v = min(max(v, prevs[i] - d), prevs[i] + d)
                 v = min(max(v, -lim), lim)
-            out[i] = v
-        return out
+            vals[i] = v
+        return np.array(vals)
 
     def _rollout(self, x0: NDArray, taus: NDArray) -> NDArray:
         """Nonlinear nominal rollout by exponential Euler (exact for the linear part)."""
@@ -526,19 +553,21 @@ class LtvMpc:
         """
         t_start = time.perf_counter()
         x = np.asarray(x, dtype=float)
-        if x.shape != (5,) or not np.all(np.isfinite(x)) or not math.isfinite(t):
+        if x.shape != (5,) or not math.isfinite(float(x.sum()) + t):
             return self._fallback("invalid_state", t_start, 0, 0.0)
         p, N, M = self.p, self.N, self.M
         xd, taud = reference.sample_grid(t, N + 1, p.T, p)
         x = x.copy()
         x[2] = xd[0, 2] + wrap_angle(x[2] - xd[0, 2])
         # nominal trajectory
+        if self.s.linearization != "reference":
+            tau_nom = np.empty((N, 2))
+            tau_nom[:-1] = self.plan[1:]
+            tau_nom[-1] = self.plan[-1]
         if self.s.linearization == "rollout":
-            tau_nom = np.vstack([self.plan[1:], self.plan[-1:]])
             xbar = self._rollout(x, tau_nom)
             dx0 = np.zeros(5)
         elif self.s.linearization == "shooting":
-            tau_nom = np.vstack([self.plan[1:], self.plan[-1:]])
             if self._pred_prev is None:
                 xbar = self._rollout(x, tau_nom)
             else:
@@ -578,15 +607,15 @@ class LtvMpc:
             X0 = np.zeros((5, nz2 + 1))
             X0[:, -1] = dx0
             TW = _propagate_loop(Ad, V, X0)
+            TW[:, :, :nz2] *= self._dvec
         Theta = TW[:, :, :nz2]
         w = TW[:, :, -1]
         free = xbar[1:] + w
         err = (free - xd[1:]).reshape(-1)
-        Theta *= self._dvec
         Tf = Theta.reshape(5 * N, nz2)
         QT = self._qdiag[:, None] * Tf
         H = Tf.T @ QT
-        H[np.diag_indices(nz2)] += self._rdiag
+        H.reshape(-1)[self._hdiag] += self._rdiag
         g = QT.T @ err
         if not self.incremental:
             g -= self._rdiag * taud[:M].reshape(-1) / self._dvec
@@ -607,17 +636,20 @@ class LtvMpc:
             hi[nz2:2 * nz2] = self._tm_tile - tp
         r0 = self._n_fixed
         cap = self.s.u_cap
-        Tu = Theta[:, 3, :]
-        A[r0: r0 + N, :nz2] = Tu
-        A[r0 + N: r0 + 2 * N, :nz2] = Tu
-        lo[r0: r0 + N], hi[r0: r0 + N] = -np.inf, cap - free[:, 3]
-        lo[r0 + N: r0 + 2 * N], hi[r0 + N: r0 + 2 * N] = -cap - free[:, 3], np.inf
+        ck = self._cap_k
+        nck = ck.size
+        Tu = Theta[ck, 3, :]
+        fu = free[ck, 3]
+        A[r0: r0 + nck, :nz2] = Tu
+        A[r0 + nck: r0 + 2 * nck, :nz2] = Tu
+        lo[r0: r0 + nck], hi[r0: r0 + nck] = -np.inf, cap - fu
+        lo[r0 + nck: r0 + 2 * nck], hi[r0 + nck: r0 + 2 * nck] = -cap - fu, np.inf
         if self.s.pool_walls:
             m_ = self.s.wall_margin
             wk = self._wall_k
             nw = wk.size
             bounds = ((0, m_, self.s.pool_length - m_), (1, m_, self.s.pool_width - m_))
-            rr = r0 + 2 * N
+            rr = r0 + 2 * nck
             for axis, lo_b, hi_b in bounds:
                 Tax = Theta[wk, axis, :]
                 fr = free[wk, axis]
@@ -629,8 +661,8 @@ class LtvMpc:
         lo[-1], hi[-1] = 0.0, np.inf
         t_qp = time.perf_counter()
         solver = self._solver
-        solver.update(q=q, l=lo, u=hi, Px=Pd.T[self._P_idx[1], self._P_idx[0]],
-                      Ax=A.T[self._A_idx])
+        solver.update(q=q, l=lo, u=hi, Px=Pd.reshape(-1).take(self._P_flat),
+                      Ax=A.reshape(-1).take(self._A_flat))
         if self._z_prev is not None:
             if self._y_prev is not None:
                 solver.warm_start(x=self._z_prev, y=self._y_prev)
@@ -643,7 +675,7 @@ class LtvMpc:
             res = solver.solve(raise_error=False)
         qp_s = time.perf_counter() - t_qp
         status = res.info.status
-        if status != "solved" or res.x is None or not np.all(np.isfinite(res.x)):
+        if status != "solved" or res.x is None or not math.isfinite(float(res.x.sum())):
             self._z_prev = None
             self._y_prev = None
             return self._fallback(status, t_start, int(res.info.iter), qp_s)
@@ -652,7 +684,14 @@ class LtvMpc:
         zs = np.concatenate([z[2:nz2], z[nz2 - 2: nz2], z[-1:]])
         if self.incremental:
             zs[nz2 - 2: nz2] = 0.0
-        self._z_prev, self._y_prev = zs, res.y
+        # and the duals of the two input boxes, which are indexed by the decision pair too
+        # (this warm start halved the worst iteration counts; the state rows sit on a strided
+        # grid, where a one-step shift has no counterpart, and keep their duals)
+        ys = res.y.copy()
+        for r0_ in ((0, nz2) if self.incremental else (0,)):
+            ys[r0_: r0_ + nz2 - 2] = res.y[r0_ + 2: r0_ + nz2]
+            ys[r0_ + nz2 - 2: r0_ + nz2] = 0.0
+        self._z_prev, self._y_prev = zs, ys
         dz = (z[:nz2] * self._dvec).reshape(M, 2)
         if self.incremental:
             taus = self.tau_prev + np.cumsum(dz, axis=0)
@@ -663,7 +702,8 @@ class LtvMpc:
         plan[M:] = taus[-1]
         tau_raw = plan[0]
         tau = self._project(tau_raw, self.tau_prev)
-        clipped = bool(np.any(np.abs(tau - tau_raw) > 1e-12))
+        d0, d1 = (tau - tau_raw).tolist()
+        clipped = max(abs(d0), abs(d1)) > 1e-12
         plan[0] = tau
         pred = xbar[1:] + (Tf @ z[:nz2]).reshape(N, 5) + w
         self.plan = plan
