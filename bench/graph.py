@@ -3,8 +3,8 @@
 1. Lockstep (sim time): simulated seconds per wall second of the stepping phase.
 2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
    share it) to the receipt of the thruster command carrying that stamp, median / p99 / max,
-   and missed cycles (a command that never came, or came after the next measurement), over a
-   run of --duration seconds.
+   and missed cycles (a command that never came, or came after the next measurement), counted
+   from the first command on, over a run of --duration seconds.
 
 Each run goes through ``bsr-launch sim --json`` on a leased ROS domain of this machine.
 Usage: python bench/graph.py [--duration 60]
@@ -52,8 +52,9 @@ def main() -> None:
           f"  image stamp -> thrusters/command received")
     print(f"{'real time: latency p99 [ms]':<34}{lat.get('p99', float('nan')):>12.2f}")
     print(f"{'real time: latency max [ms]':<34}{lat.get('max', float('nan')):>12.2f}")
-    print(f"{'real time: missed cycles':<34}{t['missed_cycles']:>12d}  of {t['cycles']} "
-          f"({rt['duration_s']:.0f} s at 20 Hz), MSE {[round(v, 4) for v in rt['mse']]}")
+    print(f"{'real time: missed cycles':<34}{t['missed_cycles']:>12d}  of {t['cycles']} after "
+          f"the first command ({t.get('startup_cycles', 0)} before it, graph starting; "
+          f"{rt['duration_s']:.0f} s at 20 Hz), MSE {[round(v, 4) for v in rt['mse']]}")
     print(f"{'real time: sim s per wall s':<34}{t['sim_per_wall']:>12.3f}")
 
 

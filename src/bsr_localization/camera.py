@@ -454,14 +454,18 @@ class CameraModel:
         guess = cv2.undistortPoints(px.reshape(-1, 1, 2), self._K_cv, self.dist, None, None,
                                     None, _UNDISTORT_CRITERIA).reshape(-1, 2)
         xy = guess.astype(float)
-        for _ in range(3):
-            d, J = self._distort(xy[:, 0], xy[:, 1], jac=True)
-            res = d - target
-            ok = np.abs(np.linalg.det(J)) > 1e-12
-            step = np.zeros_like(xy)
-            step[ok] = np.linalg.solve(J[ok], res[ok][:, :, None])[:, :, 0]
-            xy = xy - step
         d, _ = self._distort(xy[:, 0], xy[:, 1])
+        for _ in range(3):  # Newton (2x2 systems by Cramer's rule) until converged
+            res = d - target
+            if np.max(np.abs(res), initial=0.0) <= 1e-13:
+                break
+            _, J = self._distort(xy[:, 0], xy[:, 1], jac=True)
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+            ok = np.abs(det) > 1e-12
+            inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+            xy[:, 0] -= (J[:, 1, 1] * res[:, 0] - J[:, 0, 1] * res[:, 1]) * inv
+            xy[:, 1] -= (J[:, 0, 0] * res[:, 1] - J[:, 1, 0] * res[:, 0]) * inv
+            d, _ = self._distort(xy[:, 0], xy[:, 1])
         bad = ~(np.max(np.abs(d - target), axis=1) <= 1e-9)
         xy[bad] = np.nan
         return xy

@@ -400,7 +400,11 @@ def fix_from_image(image: NDArray, camera: CameraModel,
 
 def _fix_from_detection(det: Detection, camera: CameraModel, s: DetectionSettings,
                         m: MarkerGeometry, plane_z: float | None) -> CameraFix | None:
-    outer = camera.pixel_to_pool(det.contour_px, plane_z)
+    n_outer = det.contour_px.shape[0]
+    both = (det.contour_px if det.hole_contour_px is None
+            else np.vstack([det.contour_px, det.hole_contour_px]))
+    mapped = camera.pixel_to_pool(both, plane_z)  # one call for outline and hole
+    outer = mapped[:n_outer]
     if not np.all(np.isfinite(outer)):
         return None
     x, y, area = polygon_centroid(outer)
@@ -409,7 +413,7 @@ def _fix_from_detection(det: Detection, camera: CameraModel, s: DetectionSetting
         return None
     yaw = None
     if det.hole_contour_px is not None:
-        hole = camera.pixel_to_pool(det.hole_contour_px, plane_z)
+        hole = mapped[n_outer:]
         if np.all(np.isfinite(hole)):
             hx, hy, _ = polygon_centroid(hole)
             dist = math.hypot(hx - x, hy - y)

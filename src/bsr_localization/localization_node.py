@@ -340,13 +340,14 @@ class LocalizationNode(Node):
         fix = self._detect(msg)
         if fix is not None:
             self.counts["fixes"] += 1
-            self._publish_fix(msg, fix)
             est = self.ekf.update_camera(t, fix)
         else:
             self.counts["missed"] += 1
             est = self.ekf.predict(t)
-        if est is not None:
+        if est is not None:  # odom first: the controller waits for it, not for the fix
             self._publish_odom(msg, est)
+        if fix is not None:
+            self._publish_fix(msg, fix)
 
     def _fuse_imu_until(self, ns: int) -> None:
         due = sorted((r for r in self._imu if r[0] <= ns), key=lambda r: r[0])

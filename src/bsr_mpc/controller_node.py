@@ -237,7 +237,8 @@ class ControllerNode(Node):
             self.last_info = info
             self._max_compute_s = max(self._max_compute_s, info.compute_s)
             pred = np.asarray(info.predicted)
-            if pred.ndim == 2 and pred.shape[0] > 0:
+            # built only for a listener (25 stamped poses cost a few tenths of a millisecond)
+            if pred.ndim == 2 and pred.shape[0] > 0 and self._pub_pred.get_subscription_count():
                 T_ns = round(self.model.T * _NS)
                 stamps = [ns_to_stamp(stamp_ns + (k + 1) * T_ns) for k in range(pred.shape[0])]
                 self._pub_pred.publish(make_path(msg.header.stamp, pred[:, :3],

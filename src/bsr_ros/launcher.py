@@ -61,7 +61,7 @@ def default_config(name: str = "sim.yaml") -> Path:
 class _Monitor:
     """An in-process rclpy node that records what the metrics need."""
 
-    def __init__(self, namespace: str = "/bsr") -> None:
+    def __init__(self, namespace: str = "/bsr", command_timing: bool = True) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import WrenchStamped
@@ -97,7 +97,8 @@ class _Monitor:
         self.cmd_rx_ns: dict[int, int] = {}
         from sensor_msgs.msg import JointState
 
-        n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep)
+        if command_timing:  # only the real-time latency needs it: one wake-up less per step
+            n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep)
         n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
                               deep)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
@@ -136,7 +137,8 @@ class _Monitor:
         """Sim seconds per wall second; in real time also the latency from a measurement's
         stamp (camera image, IMU and ground truth share it) to the receipt of the thruster
         command carrying that stamp [ms], and the cycles whose command never came or came
-        after the next measurement (missed)."""
+        after the next measurement (missed), counted from the first command on (before it
+        the graph is still starting: ``startup_cycles``)."""
         with self.lock:
             ks = sorted(self.gt_wall)
             out: dict[str, Any] = {"sim_per_wall": None}
@@ -145,13 +147,16 @@ class _Monitor:
                 out["sim_per_wall"] = (ks[-1] - ks[0]) * 1e-9 / wall if wall > 0 else None
             if realtime and ks:
                 lat = np.array([(self.cmd_rx_ns[k] - k) * 1e-6 for k in ks if k in self.cmd_rx_ns])
-                missed = sum(1 for k in ks[:-1] if k not in self.cmd_rx_ns
+                first = min(self.cmd_rx_ns) if self.cmd_rx_ns else ks[-1]
+                loop = [k for k in ks[:-1] if k >= first]
+                missed = sum(1 for k in loop if k not in self.cmd_rx_ns
                              or self.cmd_rx_ns[k] - k > period_s * 1e9)
                 out["latency_ms"] = ({"median": float(np.median(lat)),
                                       "p99": float(np.percentile(lat, 99)),
                                       "max": float(lat.max())} if lat.size else None)
                 out["missed_cycles"] = int(missed)
-                out["cycles"] = len(ks) - 1
+                out["cycles"] = len(loop)
+                out["startup_cycles"] = len(ks) - 1 - len(loop)
         return out
 
     def _on_fix(self, msg: Any) -> None:
@@ -320,7 +325,7 @@ def launch_sim(args: argparse.Namespace) -> int:
                                 "record.duration_s": float(duration)}
         nodes.append("recorder")
     overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n in nodes}))
-    mon = _Monitor()
+    mon = _Monitor(command_timing=args.realtime)
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
     try:

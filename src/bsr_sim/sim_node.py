@@ -12,14 +12,15 @@ Publishes
     ``/diagnostics``.
 
 Modes (``sim.mode``)
-    ``lockstep``: at step k the node publishes ``/clock`` = t_k = k T and the measurements
-    stamped t_k, then waits for the ``thrusters/command`` stamped t_k, applies it over
-    ``[t_k, t_k+1]`` and repeats. If no such command arrives within ``sim.lockstep_timeout_s``
-    of wall time, the step is taken with the last command and counted as a *miss*. Commands
-    with another stamp are counted as stale (or early) and ignored. At start the t_0
-    measurements are republished every ``sim.start_republish_s`` until the first answer (the
-    rest of the graph may still be discovering); if none comes within ``sim.start_timeout_s``
-    the node fails (exit 1). Stamps are exact integers of nanoseconds ``k * round(T * 1e9)``.
+    ``lockstep``: at step k the node publishes the measurements stamped t_k (IMU, image, ground
+    truth, in that order) and then ``/clock`` = t_k = k T, then waits for the
+    ``thrusters/command`` stamped t_k, applies it over ``[t_k, t_k+1]`` and repeats. If no such
+    command arrives within ``sim.lockstep_timeout_s`` of wall time, the step is taken with the
+    last command and counted as a *miss*. Commands with another stamp are counted as stale (or
+    early) and ignored. At start the t_0 measurements are republished every
+    ``sim.start_republish_s`` until the first answer (the rest of the graph may still be
+    discovering); if none comes within ``sim.start_timeout_s`` the node fails (exit 1). Stamps
+    are exact integers of nanoseconds ``k * round(T * 1e9)``.
     ``realtime``: a steady-clock timer steps at 1/T with the latest command, or zero thrust if
     there is none or it is older than ``sim.command_timeout_s`` (steady clock); stamps are the
     node's clock (``use_sim_time`` must be false).
@@ -150,8 +151,8 @@ class CameraSeam:
         """
         key = stamp_to_ns(stamp)
         if self._last is not None and self._last[0] == key:
-            self._pub_info.publish(self._info)
             self._pub_image.publish(self._last[1])
+            self._pub_info.publish(self._info)
             return
         img = self._renderer.render(state[:3])
         msg = Image()
@@ -163,8 +164,8 @@ class CameraSeam:
         msg.step = int(img.shape[1])
         msg.data = img.tobytes()
         self._info.header.stamp = stamp
-        self._pub_info.publish(self._info)
         self._pub_image.publish(msg)
+        self._pub_info.publish(self._info)
         self._last = (key, msg)
 
 
@@ -252,10 +253,6 @@ class SimNode(Node):
     # ------------------------------------------------------------------ publishing
     def _publish_measurements(self) -> None:
         stamp = self._stamp()
-        if self._pub_clock is not None:
-            clk = ClockMsg()
-            clk.clock = stamp
-            self._pub_clock.publish(clk)
         s = self.settings
         yaw, rate = self.sim.imu()
         imu = Imu()
@@ -271,11 +268,19 @@ class SimNode(Node):
             max(s.yaw_rate_noise_std_radps**2, _VAR_FLOOR)]
         imu.linear_acceleration_covariance[0] = -1.0  # not measured
         self._pub_imu.publish(imu)
+        # the image next (the loop waits for it), the ground truth (observers only) last
+        if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
+            self._camera.publish(stamp, self.sim.state)
         if not self._started:
             self._observers_at_t0 = self._pub_gt.get_subscription_count()
         self._pub_gt.publish(make_odometry(stamp, self.sim.state))
-        if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
-            self._camera.publish(stamp, self.sim.state)
+        if self._pub_clock is not None:
+            # /clock last: each of its subscribers (every node) wakes up for it, which would
+            # otherwise hold up the image; the nodes act on the measurements' stamps, and
+            # their watchdogs run on the steady clock (DESIGN.md, Time)
+            clk = ClockMsg()
+            clk.clock = stamp
+            self._pub_clock.publish(clk)
 
     def _status(self) -> Any:
         rs = self.run_settings
