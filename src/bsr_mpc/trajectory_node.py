@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from bsr_model.config import ConfigError, Param, validate
 from bsr_model.dynamics import surge_drag, yaw_drag
@@ -315,6 +316,10 @@ class TrajectoryNode(Node):
         self.get_logger().info(
             f"published '{s.name}' ({len(traj_msg.points)} points, {self.trajectory.duration:.2f}"
             f" s, drag '{self.model.drag}'), start at {start / _NS:.3f} s")
+        if self.get_parameter("use_sim_time").value:
+            # nothing here reads the clock any more: stop taking /clock, which would wake
+            # this process at every simulator step (only log lines carry its time now)
+            self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, False)])
 
 
 def main(args: list[str] | None = None) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import struct
 import sys
 import tempfile
 import threading
@@ -58,49 +59,62 @@ def default_config(name: str = "sim.yaml") -> Path:
     return Path(__file__).resolve().parents[2] / "config" / name
 
 
+def _stamp_of_cdr(raw: bytes) -> int | None:
+    """``header.stamp`` [ns] of a serialized message whose first field is a
+    ``std_msgs/Header`` (CDR: 4 bytes of encapsulation, then int32 sec and uint32 nanosec)."""
+    if len(raw) < 12 or raw[0] != 0 or raw[1] not in (0, 1):
+        return None
+    sec, nsec = struct.unpack_from("<iI" if raw[1] == 1 else ">iI", raw, 4)
+    return sec * 1_000_000_000 + nsec
+
+
 class _Monitor:
-    """An in-process rclpy node that records what the metrics need."""
+    """An in-process rclpy node that records what the metrics need.
+
+    It takes its topics *serialized* (``raw=True``) and keeps the bytes, with the stamp read
+    off the CDR header and the receipt time; messages are deserialized only when a metric
+    asks for them, after the run. Deserializing ground truth, fixes and diagnostics as they
+    came cost this process most of a core in lockstep, on the same two cores the loop runs on.
+    """
 
     def __init__(self, namespace: str = "/bsr", command_timing: bool = True) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import WrenchStamped
+        from geometry_msgs.msg import PoseWithCovarianceStamped, WrenchStamped
         from nav_msgs.msg import Odometry
         from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
         from trajectory_msgs.msg import MultiDOFJointTrajectory
 
         from .qos import latched_qos
 
         self._rclpy = rclpy
+        self._types = {"gt": Odometry, "wrench": WrenchStamped, "fix": PoseWithCovarianceStamped,
+                       "diag": DiagnosticArray}
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node("launch_monitor", namespace=namespace,
                                       context=self.context)
         deep = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-        self.gt: dict[int, np.ndarray] = {}
-        self.wrench: dict[int, np.ndarray] = {}
         self.ref_start_ns: int | None = None
-        self.status: dict[int, str] = {}
-        self.step_ms: dict[int, float] = {}
-        self.slack: dict[int, float] = {}
-        self.lock = threading.Lock()
-        n = self.node
-        n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep)
-        n.create_subscription(WrenchStamped, "cmd/wrench", self._on_wrench, deep)
-        n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
-                              latched_qos())
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep)
-        from geometry_msgs.msg import PoseWithCovarianceStamped
-
-        self.fix: dict[int, np.ndarray] = {}
+        self.lock = threading.RLock()  # the decoded views take it inside metric code holding it
+        self._raw_gt: dict[int, bytes] = {}      # latest per stamp
+        self._raw_wrench: dict[int, bytes] = {}  # first per stamp (the answer; later: repeats)
+        self._raw_fix: dict[int, bytes] = {}     # latest per stamp
+        self._raw_diag: list[bytes] = []
+        self._decoded: dict[str, Any] = {}
         self.gt_wall: dict[int, float] = {}
         self.cmd_rx_ns: dict[int, int] = {}
-        from sensor_msgs.msg import JointState
-
+        n = self.node
+        n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep, raw=True)
+        n.create_subscription(WrenchStamped, "cmd/wrench", self._on_wrench, deep, raw=True)
+        n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
+                              latched_qos())
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep, raw=True)
         if command_timing:  # only the real-time latency needs it: one wake-up less per step
-            n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep)
+            n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep, raw=True)
         n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
-                              deep)
+                              deep, raw=True)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(n)
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -115,23 +129,118 @@ class _Monitor:
         while not self._stop and self._rclpy.ok(context=self.context):
             self.executor.spin_once(timeout_sec=0.05)
 
-    def _on_gt(self, msg: Any) -> None:
-        from .convert import odometry_to_state
+    def _key(self, raw: bytes, kind: str) -> int | None:
+        k = _stamp_of_cdr(raw)
+        if k is None:  # not little/big-endian plain CDR: decode it the slow way
+            from rclpy.serialization import deserialize_message
 
+            k = self._ns(deserialize_message(raw, self._types[kind]).header.stamp)
+        return k
+
+    def _on_gt(self, raw: bytes) -> None:
+        now = time.monotonic()
+        k = self._key(raw, "gt")
         with self.lock:
-            k = self._ns(msg.header.stamp)
-            self.gt[k] = odometry_to_state(msg)
-            self.gt_wall.setdefault(k, time.monotonic())
+            self._raw_gt[k] = raw
+            self.gt_wall.setdefault(k, now)
+            self._decoded.pop("gt", None)
 
-    def _on_wrench(self, msg: Any) -> None:
-        with self.lock:  # the first wrench of a stamp is the answer; later ones are repeats
-            self.wrench.setdefault(self._ns(msg.header.stamp), np.array(
-                [msg.wrench.force.x, msg.wrench.torque.z]))
+    def _on_wrench(self, raw: bytes) -> None:
+        k = self._key(raw, "wrench")
+        with self.lock:
+            if k not in self._raw_wrench:
+                self._raw_wrench[k] = raw
+                self._decoded.pop("wrench", None)
 
-    def _on_cmd(self, msg: Any) -> None:
+    def _on_cmd(self, raw: bytes) -> None:
         now = time.time_ns()
+        k = _stamp_of_cdr(raw)
+        if k is not None:
+            with self.lock:
+                self.cmd_rx_ns.setdefault(k, now)
+
+    def _on_fix(self, raw: bytes) -> None:
+        k = self._key(raw, "fix")
         with self.lock:
-            self.cmd_rx_ns.setdefault(self._ns(msg.header.stamp), now)
+            self._raw_fix[k] = raw
+            self._decoded.pop("fix", None)
+
+    def _on_diag(self, raw: bytes) -> None:
+        with self.lock:
+            self._raw_diag.append(raw)
+            self._decoded.pop("diag", None)
+
+    # ------------------------------------------------------------------ decoded views
+    def _view(self, kind: str) -> Any:
+        """Decode (once, then cached until new data came) what the metrics read."""
+        from rclpy.serialization import deserialize_message
+
+        from .convert import controller_step, odometry_to_state
+
+        with self.lock:
+            if kind in self._decoded:
+                return self._decoded[kind]
+            if kind == "gt":
+                out: Any = {k: odometry_to_state(deserialize_message(r, self._types["gt"]))
+                            for k, r in self._raw_gt.items()}
+            elif kind == "wrench":
+                out = {}
+                for k, r in self._raw_wrench.items():
+                    m = deserialize_message(r, self._types["wrench"])
+                    out[k] = np.array([m.wrench.force.x, m.wrench.torque.z])
+            elif kind == "fix":
+                out = {}
+                for k, r in self._raw_fix.items():
+                    p = deserialize_message(r, self._types["fix"]).pose.pose.position
+                    out[k] = np.array([p.x, p.y])
+            else:
+                status: dict[int, str] = {}
+                step_ms: dict[int, float] = {}
+                slack: dict[int, float] = {}
+                for r in self._raw_diag:
+                    for st in deserialize_message(r, self._types["diag"]).status:
+                        step = controller_step(st)
+                        if step is None:
+                            continue
+                        if step.solver_status is not None:
+                            status[step.stamp_ns] = step.solver_status
+                        if step.compute_ms is not None:
+                            step_ms[step.stamp_ns] = step.compute_ms
+                        if step.slack is not None:
+                            slack[step.stamp_ns] = step.slack
+                out = (status, step_ms, slack)
+            self._decoded[kind] = out
+            return out
+
+    @property
+    def gt(self) -> dict[int, np.ndarray]:
+        """Ground-truth states by stamp [ns]."""
+        return self._view("gt")
+
+    @property
+    def wrench(self) -> dict[int, np.ndarray]:
+        """The controller's answer ``[Fu, Fr]`` by stamp [ns]."""
+        return self._view("wrench")
+
+    @property
+    def fix(self) -> dict[int, np.ndarray]:
+        """Camera fixes ``[x, y]`` by stamp [ns]."""
+        return self._view("fix")
+
+    @property
+    def status(self) -> dict[int, str]:
+        """Solver status by stamp [ns] (the controller's per-step diagnostics)."""
+        return self._view("diag")[0]
+
+    @property
+    def step_ms(self) -> dict[int, float]:
+        """Controller compute time by stamp [ms]."""
+        return self._view("diag")[1]
+
+    @property
+    def slack(self) -> dict[int, float]:
+        """MPC slack by stamp."""
+        return self._view("diag")[2]
 
     def timing_stats(self, realtime: bool, period_s: float) -> dict[str, Any]:
         """Sim seconds per wall second; in real time also the latency from a measurement's
@@ -159,11 +268,6 @@ class _Monitor:
                 out["startup_cycles"] = len(ks) - 1 - len(loop)
         return out
 
-    def _on_fix(self, msg: Any) -> None:
-        with self.lock:
-            p = msg.pose.pose.position
-            self.fix[self._ns(msg.header.stamp)] = np.array([p.x, p.y])
-
     def camera_fix_stats(self) -> dict[str, Any]:
         """RMS of the camera fixes against the ground truth at the same stamps [m]."""
         with self.lock:
@@ -179,28 +283,12 @@ class _Monitor:
         with self.lock:
             self.ref_start_ns = self._ns(msg.header.stamp)
 
-    def _on_diag(self, msg: Any) -> None:
-        from .convert import controller_step
-
-        for st in msg.status:
-            step = controller_step(st)
-            if step is None:
-                continue
-            with self.lock:
-                k = step.stamp_ns
-                if step.solver_status is not None:
-                    self.status[k] = step.solver_status
-                if step.compute_ms is not None:
-                    self.step_ms[k] = step.compute_ms
-                if step.slack is not None:
-                    self.slack[k] = step.slack
-
     def reached(self, t_rel_s: float) -> bool:
         """True once a ground-truth sample at ``t_rel_s`` after the reference start came."""
         with self.lock:
-            if self.ref_start_ns is None or not self.gt:
+            if self.ref_start_ns is None or not self._raw_gt:
                 return False
-            return max(self.gt) - self.ref_start_ns >= t_rel_s * 1e9
+            return max(self._raw_gt) - self.ref_start_ns >= t_rel_s * 1e9
 
     def wait_for_publishers(self, topics: tuple[str, ...], timeout: float) -> None:
         """Wait (bounded) until every topic has a publisher this monitor has discovered."""

@@ -95,9 +95,20 @@ class RenderSettings:
         return cls(**{k.split(".", 1)[1]: v for k, v in checked.items()})
 
 
+_UNIT: dict[int, NDArray] = {}
+
+
 def _circle(cx: float, cy: float, r: float, z: float, n: int = _CIRCLE_VERTICES) -> NDArray:
-    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-    return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full(n, z)])
+    unit = _UNIT.get(n)
+    if unit is None:  # cos / sin of the n vertex angles, once per n
+        a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        unit = _UNIT[n] = np.column_stack([np.cos(a), np.sin(a)])
+    out = np.empty((n, 3))
+    np.multiply(unit, r, out=out[:, :2])
+    out[:, 0] += cx
+    out[:, 1] += cy
+    out[:, 2] = z
+    return out
 
 
 def _rectangle(x0: float, y0: float, x1: float, y1: float, z: float,
@@ -151,8 +162,8 @@ class TopDownRenderer:
 
     # ------------------------------------------------------------------ drawing
     def _fill(self, img: NDArray, outline_pool: NDArray, level: int,
-              offset: tuple[int, int] = (0, 0)) -> None:
-        px = self.camera.project(outline_pool)
+              offset: tuple[int, int] = (0, 0), projected: NDArray | None = None) -> None:
+        px = self.camera.project(outline_pool) if projected is None else projected
         px = px[np.all(np.isfinite(px), axis=1)]
         if px.shape[0] < 3:
             return
@@ -189,8 +200,15 @@ class TopDownRenderer:
         s, m = self.settings, self.marker
         z = self.camera.settings.marker_height_m
         img = self._background.copy()
-        body = _circle(x, y, max(s.robot_radius_m, m.radius_m), z)
-        bpx = self.camera.project(body)
+        hx = x + m.hole_offset_m * math.cos(th)
+        hy = y + m.hole_offset_m * math.sin(th)
+        # the three outlines projected in one call: robot top, marker disc, hole
+        n = _CIRCLE_VERTICES
+        outlines = np.vstack([_circle(x, y, s.robot_radius_m, z), _circle(x, y, m.radius_m, z),
+                              _circle(hx, hy, m.hole_radius_m, z, 64)])
+        allpx = self.camera.project(outlines)
+        robot_px, marker_px, hole_px = allpx[:n], allpx[n:2 * n], allpx[2 * n:]
+        bpx = robot_px if s.robot_radius_m >= m.radius_m else marker_px
         if np.all(np.isfinite(bpx)):
             h, w = img.shape
             pad = self._margin + 2
@@ -206,11 +224,9 @@ class TopDownRenderer:
                 patch = self._raw[pv0:pv1, pu0:pu1].copy()
                 off = (pu0, pv0)
                 if s.robot_radius_m > 0:
-                    self._fill(patch, _circle(x, y, s.robot_radius_m, z), s.robot_level, off)
-                self._fill(patch, _circle(x, y, m.radius_m, z), s.marker_level, off)
-                hx = x + m.hole_offset_m * math.cos(th)
-                hy = y + m.hole_offset_m * math.sin(th)
-                self._fill(patch, _circle(hx, hy, m.hole_radius_m, z, 64), s.robot_level, off)
+                    self._fill(patch, outlines[:n], s.robot_level, off, robot_px)
+                self._fill(patch, outlines[n:2 * n], s.marker_level, off, marker_px)
+                self._fill(patch, outlines[2 * n:], s.robot_level, off, hole_px)
                 patch = self._blur(patch)
                 img[v0:v1, u0:u1] = patch[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
         if noise and self._noise is not None:
