@@ -4,7 +4,8 @@
 2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
    share it) to the receipt of the thruster command carrying that stamp, median / p99 / max,
    and missed cycles (a command that never came, or came after the next measurement), counted
-   from the first command on, over a run of --duration seconds.
+   from the first command on, over a run of --duration seconds; once for the whole loop and
+   once in steady state (from 2 s after the first command, when DDS discovery has settled).
 
 Each run goes through ``bsr-launch sim --json`` on a leased ROS domain of this machine.
 Usage: python bench/graph.py [--duration 60]
@@ -47,14 +48,19 @@ def main() -> None:
     print(f"{'lockstep sim s per wall s':<34}{t['sim_per_wall']:>12.2f}  pool square 0.2 m/s, "
           f"{lock['duration_s']:.0f} s, MSE {[round(v, 4) for v in lock['mse']]}")
     t = rt["timing"]
-    lat = t["latency_ms"] or {}
-    print(f"{'real time: latency median [ms]':<34}{lat.get('median', float('nan')):>12.2f}"
-          f"  image stamp -> thrusters/command received")
-    print(f"{'real time: latency p99 [ms]':<34}{lat.get('p99', float('nan')):>12.2f}")
-    print(f"{'real time: latency max [ms]':<34}{lat.get('max', float('nan')):>12.2f}")
-    print(f"{'real time: missed cycles':<34}{t['missed_cycles']:>12d}  of {t['cycles']} after "
-          f"the first command ({t.get('startup_cycles', 0)} before it, graph starting; "
-          f"{rt['duration_s']:.0f} s at 20 Hz), MSE {[round(v, 4) for v in rt['mse']]}")
+    st = t.get("steady") or {}
+    for label, part in (("whole loop", t), (f"steady, from {st.get('after_s', 0):.0f} s", st)):
+        lat = part.get("latency_ms") or {}
+        print(f"{'real time, ' + label + ':':<34}")
+        print(f"{'  latency median [ms]':<34}{lat.get('median', float('nan')):>12.2f}"
+              f"  image stamp -> thrusters/command received")
+        print(f"{'  latency p99 [ms]':<34}{lat.get('p99', float('nan')):>12.2f}")
+        print(f"{'  latency max [ms]':<34}{lat.get('max', float('nan')):>12.2f}")
+        print(f"{'  missed cycles':<34}{part.get('missed_cycles', -1):>12d}  of "
+              f"{part.get('cycles', 0)}")
+    print(f"{'':<34}{'':>12}  cycles from the first command on ({t.get('startup_cycles', 0)} "
+          f"before it, graph starting); {rt['duration_s']:.0f} s at 20 Hz, MSE "
+          f"{[round(v, 4) for v in rt['mse']]}")
     print(f"{'real time: sim s per wall s':<34}{t['sim_per_wall']:>12.3f}")
 
 

@@ -59,6 +59,10 @@ def default_config(name: str = "sim.yaml") -> Path:
     return Path(__file__).resolve().parents[2] / "config" / name
 
 
+#: Real-time latency statistics "steady" start this long after the first thruster command [s].
+STEADY_AFTER_S = 2.0
+
+
 def _stamp_of_cdr(raw: bytes) -> int | None:
     """``header.stamp`` [ns] of a serialized message whose first field is a
     ``std_msgs/Header`` (CDR: 4 bytes of encapsulation, then int32 sec and uint32 nanosec)."""
@@ -242,12 +246,19 @@ class _Monitor:
         """MPC slack by stamp."""
         return self._view("diag")[2]
 
-    def timing_stats(self, realtime: bool, period_s: float) -> dict[str, Any]:
+    def timing_stats(self, realtime: bool, period_s: float,
+                     settle_s: float = STEADY_AFTER_S) -> dict[str, Any]:
         """Sim seconds per wall second; in real time also the latency from a measurement's
         stamp (camera image, IMU and ground truth share it) to the receipt of the thruster
         command carrying that stamp [ms], and the cycles whose command never came or came
-        after the next measurement (missed), counted from the first command on (before it
-        the graph is still starting: ``startup_cycles``)."""
+        after the next measurement (missed).
+
+        Cycles count from the first command on (before it the graph is still starting:
+        ``startup_cycles``). ``latency_ms`` / ``missed_cycles`` cover all of them;
+        ``steady`` the same from ``settle_s`` after the first command on, once DDS discovery
+        among the processes has settled (its bursts stall every process for up to a few
+        hundred milliseconds in the first second or two).
+        """
         with self.lock:
             ks = sorted(self.gt_wall)
             out: dict[str, Any] = {"sim_per_wall": None}
@@ -255,17 +266,26 @@ class _Monitor:
                 wall = self.gt_wall[ks[-1]] - self.gt_wall[ks[0]]
                 out["sim_per_wall"] = (ks[-1] - ks[0]) * 1e-9 / wall if wall > 0 else None
             if realtime and ks:
-                lat = np.array([(self.cmd_rx_ns[k] - k) * 1e-6 for k in ks if k in self.cmd_rx_ns])
                 first = min(self.cmd_rx_ns) if self.cmd_rx_ns else ks[-1]
                 loop = [k for k in ks[:-1] if k >= first]
-                missed = sum(1 for k in loop if k not in self.cmd_rx_ns
-                             or self.cmd_rx_ns[k] - k > period_s * 1e9)
-                out["latency_ms"] = ({"median": float(np.median(lat)),
-                                      "p99": float(np.percentile(lat, 99)),
-                                      "max": float(lat.max())} if lat.size else None)
-                out["missed_cycles"] = int(missed)
+                steady = [k for k in loop if k >= first + settle_s * 1e9]
+
+                def stats(cycles: list[int]) -> tuple[dict[str, float] | None, int]:
+                    lat = np.array([(self.cmd_rx_ns[k] - k) * 1e-6 for k in cycles
+                                    if k in self.cmd_rx_ns])
+                    missed = sum(1 for k in cycles if k not in self.cmd_rx_ns
+                                 or self.cmd_rx_ns[k] - k > period_s * 1e9)
+                    summary = ({"median": float(np.median(lat)),
+                                "p99": float(np.percentile(lat, 99)),
+                                "max": float(lat.max())} if lat.size else None)
+                    return summary, int(missed)
+
+                out["latency_ms"], out["missed_cycles"] = stats(loop)
                 out["cycles"] = len(loop)
                 out["startup_cycles"] = len(ks) - 1 - len(loop)
+                lat_s, missed_s = stats(steady)
+                out["steady"] = {"after_s": settle_s, "latency_ms": lat_s,
+                                 "missed_cycles": missed_s, "cycles": len(steady)}
         return out
 
     def camera_fix_stats(self) -> dict[str, Any]:
