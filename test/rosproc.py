@@ -26,6 +26,7 @@ fails the test loudly, naming what it waited for and the state of the node proce
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
@@ -34,7 +35,7 @@ import pytest
 
 from bsr_ros.procs import DomainLease, ProcessDiedError, ProcessGroup, ros_env
 
-__all__ = ["RosTestClient", "node_procs", "ros_domain"]
+__all__ = ["RosTestClient", "StallWatch", "node_procs", "ros_domain"]
 
 
 @pytest.fixture
@@ -61,6 +62,39 @@ def node_procs(ros_domain: dict[str, str], tmp_path: Any) -> Iterator[ProcessGro
         print(group.report())
         for name, proc in group.procs.items():
             print(f"----- {name} log -----\n{proc.tail(60)}")
+
+
+class StallWatch:
+    """Detects the machine not running this process: a thread that sleeps ``tick_s`` in a loop
+    and records every wake-up that came more than ``gap_s`` late.
+
+    A test with a tight wall-clock bound (tens of milliseconds) uses it to tell a failure of
+    the nodes from the machine freezing while it measured (seen here: whole-machine stalls of
+    0.3 to 1 s, every process at once); it may then repeat the measurement, and says so.
+    """
+
+    def __init__(self, tick_s: float = 0.005, gap_s: float = 0.08) -> None:
+        self.tick_s, self.gap_s = tick_s, gap_s
+        self.gaps: list[tuple[float, float]] = []  # (monotonic before, after)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        last = time.monotonic()
+        while not self._stop.wait(self.tick_s):
+            now = time.monotonic()
+            if now - last > self.tick_s + self.gap_s:
+                self.gaps.append((last, now))
+            last = now
+
+    def worst_in(self, t0: float, t1: float) -> float:
+        """Longest recorded stall overlapping ``[t0, t1]`` (monotonic) [s]; 0 if none."""
+        return max((b - a for a, b in self.gaps if a <= t1 and b >= t0), default=0.0)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
 
 
 class RosTestClient:

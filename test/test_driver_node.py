@@ -149,35 +149,47 @@ def test_allocation_through_node_reproduces_wrench_and_nan_is_neutral(ros_domain
 
 
 def test_killed_command_source_brings_thrusters_to_neutral(ros_domain, node_procs, tmp_path):
+    """Neutral within cmd_timeout + 50 ms of the SIGKILL; a measurement during which this
+    machine stalled as a whole (rosproc.StallWatch) is repeated, at most twice, and reported."""
     timeout_s = 0.25
     _start_driver(node_procs, tmp_path)
+    watch = rosproc.StallWatch()
     with RosTestClient(ros_domain, procs=node_procs) as client:
         arrivals: list[tuple[float, list[float]]] = []
         client.subscribe("thrusters/command", JointState,
                          callback=lambda m: arrivals.append((time.monotonic(), list(m.effort))))
         diags = client.subscribe("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
         argv = [sys.executable, "-c", SOURCE]
-        source = node_procs.start("wrench_source", argv)
-        node_procs.wait_ready("wrench_source", timeout=30)
-        client.wait_for(lambda: len(arrivals) >= 10 and any(arrivals[-1][1]), timeout=15,
-                        what="10 commands from the live source")
-        n_before = len(arrivals)
-        t_kill = time.monotonic()
-        os.kill(source.pid, signal.SIGKILL)
-        source.popen.wait(timeout=5)
+        try:
+            for attempt in range(3):
+                name = f"wrench_source_{attempt}"
+                source = node_procs.start(name, argv)
+                source.wait_for_line(r"^wrench_source: ready\s*$", timeout=30)
+                n_live = len(arrivals)
+                client.wait_for(lambda n=n_live: len(arrivals) >= n + 10 and any(arrivals[-1][1]),
+                                timeout=15, what="10 commands from the live source")
+                n_before = len(arrivals)
+                t_kill = time.monotonic()
+                os.kill(source.pid, signal.SIGKILL)
+                source.popen.wait(timeout=5)
 
-        def first_neutral() -> float | None:
-            for t, effort in arrivals[n_before:]:
-                if effort == [0.0] * 4:
-                    return t
-            return None
+                def first_neutral(n=n_before) -> float | None:
+                    for t, effort in arrivals[n:]:
+                        if effort == [0.0] * 4:
+                            return t
+                    return None
 
-        t_neutral = client.wait_for(first_neutral, timeout=5,
-                                    what="a neutral command after the kill",
-                                    check_procs=False)
-        latency = t_neutral - t_kill
-        print(f"kill -> neutral command received: {latency * 1e3:.1f} ms "
-              f"(timeout {timeout_s * 1e3:.0f} ms)")
+                t_neutral = client.wait_for(first_neutral, timeout=5,
+                                            what="a neutral command after the kill",
+                                            check_procs=False)
+                latency = t_neutral - t_kill
+                stall = watch.worst_in(t_kill - 0.3, t_neutral)
+                print(f"kill -> neutral command received: {latency * 1e3:.1f} ms "
+                      f"(timeout {timeout_s * 1e3:.0f} ms; machine stall {stall * 1e3:.0f} ms)")
+                if latency <= timeout_s + 0.050 or stall < 0.1:
+                    break
+        finally:
+            watch.close()
         assert latency <= timeout_s + 0.050
         client.wait_for(lambda: any("timeout" in s.message for d in diags for s in d.status),
                         timeout=5, what="a diagnostic naming the command timeout",

@@ -190,6 +190,31 @@ def test_stale_camera_stops_thrust_and_tracking_resumes(ros_domain, node_procs, 
 
 def test_killing_the_controller_brings_the_thrusters_to_neutral(ros_domain, node_procs,
                                                                 tmp_path):
+    """Neutral within cmd_timeout + 50 ms of the SIGKILL. The bound is tight against this
+    machine's occasional whole-machine stalls (0.3-1 s, every process at once): a measurement
+    during which the test's own stall watch saw the machine stop is repeated (at most twice,
+    on a fresh graph) and reported; a slow neutral on a running machine fails at once."""
+    watch = rosproc.StallWatch()
+    try:
+        for attempt in range(3):
+            if attempt:
+                node_procs.stop_all()
+                node_procs.procs.clear()
+            t_kill, t_neutral = _kill_controller_and_wait_for_neutral(ros_domain, node_procs,
+                                                                      tmp_path)
+            delay = t_neutral - t_kill
+            stall = watch.worst_in(t_kill - 0.3, t_neutral)
+            if delay <= 0.25 + 0.05 or stall < 0.1:
+                break
+            print(f"attempt {attempt + 1}: neutral after {delay:.3f} s, but the machine stalled "
+                  f"for {stall:.3f} s meanwhile; measuring again")
+        assert delay <= 0.25 + 0.05, (delay, f"machine stall {stall:.3f} s")
+    finally:
+        watch.close()
+
+
+def _kill_controller_and_wait_for_neutral(ros_domain, node_procs, tmp_path
+                                          ) -> tuple[float, float]:
     from sensor_msgs.msg import JointState
 
     _start_realtime_graph(node_procs, tmp_path)
@@ -208,9 +233,9 @@ def test_killing_the_controller_brings_the_thrusters_to_neutral(ros_domain, node
                                     for c in cmds), timeout=5, what="neutral thrust",
                         check_procs=False)
         t_neutral = next(c[0] for c in cmds if c[0] > t_kill and all(e == 0.0 for e in c[1]))
-        assert t_neutral - t_kill <= 0.25 + 0.05, t_neutral - t_kill
         client.spin_for(0.5, check_procs=False)
         assert all(all(e == 0.0 for e in c[1]) for c in cmds if c[0] > t_neutral)
+    return t_kill, t_neutral
 
 
 def test_recorded_run_reports_the_same_metrics_as_the_launcher(ros_domain, tmp_path):
