@@ -83,8 +83,8 @@
         yaw_rate_bias_radps: 0.0
       # lockstep: publish /clock, step only when the command answering the last measurements arrives; realtime: step on a wall timer at 1/T (default lockstep; one of lockstep, realtime)
       mode: lockstep
-      # lockstep: wall-clock wait for the answering thruster command; when it expires the step is taken with the last command and counted as a miss [s] (default 1.0; range [0.001, 3600.0])
-      lockstep_timeout_s: 1.0
+      # lockstep: wall-clock wait for the answering thruster command; when it expires the step is taken with the last command and counted as a miss, and the run is no longer reproducible (5 s: this machine was seen to stall the graph for over 1 s) [s] (default 5.0; range [0.001, 3600.0])
+      lockstep_timeout_s: 5.0
       # lockstep: wall-clock wait at start for the first answered command (the rest of the graph); the node fails if none comes [s] (default 60.0; range [0.1, 86400.0])
       start_timeout_s: 60.0
       # lockstep: while waiting at start, republish the t_0 measurements this often (wall clock) so late subscribers get them [s] (default 0.5; range [0.01, 60.0])

@@ -131,9 +131,10 @@ SIM_NODE_PARAMS: tuple[Param, ...] = (
     Param("sim.mode", "lockstep", "lockstep: publish /clock, step only when the command "
           "answering the last measurements arrives; realtime: step on a wall timer at 1/T",
           kind="str", choices=("lockstep", "realtime")),
-    Param("sim.lockstep_timeout_s", 1.0, "lockstep: wall-clock wait for the answering thruster "
+    Param("sim.lockstep_timeout_s", 5.0, "lockstep: wall-clock wait for the answering thruster "
           "command; when it expires the step is taken with the last command and counted as a "
-          "miss [s]", lo=0.001, hi=3600.0),
+          "miss, and the run is no longer reproducible (5 s: this machine was seen to stall the "
+          "graph for over 1 s) [s]", lo=0.001, hi=3600.0),
     Param("sim.start_timeout_s", 60.0, "lockstep: wall-clock wait at start for the first "
           "answered command (the rest of the graph); the node fails if none comes [s]",
           lo=0.1, hi=86400.0),
@@ -293,7 +294,7 @@ class SimNodeSettings:
     """
 
     mode: str = "lockstep"
-    lockstep_timeout_s: float = 1.0
+    lockstep_timeout_s: float = 5.0
     start_timeout_s: float = 60.0
     start_republish_s: float = 0.5
     start_observers: int = 0
