@@ -1,6 +1,7 @@
 """Benchmark: the full graph (five node processes over DDS) on the pool square.
 
-1. Lockstep (sim time): simulated seconds per wall second of the stepping phase.
+1. Lockstep (sim time): simulated seconds per wall second of the stepping phase, the median of
+   --lockstep-runs identical runs (their speed varies by about 15 % from run to run here).
 2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
    share it) to the receipt of the thruster command carrying that stamp, median / p99 / max,
    and missed cycles (a command that never came, or came after the next measurement), counted
@@ -35,18 +36,25 @@ def _launch(domain: int, *args: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="real-time run length [s]")
+    ap.add_argument("--lockstep-runs", type=int, default=3,
+                    help="lockstep runs (identical; their speed varies run to run) [default 3]")
     args = ap.parse_args()
     with DomainLease() as domain:
-        lock = _launch(domain, "--trajectory", "pool_square", "--speed", "0.2")
+        locks = [_launch(domain, "--trajectory", "pool_square", "--speed", "0.2")
+                 for _ in range(max(1, args.lockstep_runs))]
         # the pool square at 0.1 m/s lasts 80 s; --duration cuts it
         rt = _launch(domain, "--trajectory", "pool_square", "--speed", "0.1", "--realtime",
                      "--duration", str(args.duration))
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}")
     print(f"{'run':<34}{'value':>12}  notes")
-    t = lock["timing"]
-    print(f"{'lockstep sim s per wall s':<34}{t['sim_per_wall']:>12.2f}  pool square 0.2 m/s, "
-          f"{lock['duration_s']:.0f} s, MSE {[round(v, 4) for v in lock['mse']]}")
+    speeds = sorted(r["timing"]["sim_per_wall"] for r in locks)
+    lock = locks[0]
+    same = all(r["mse"] == lock["mse"] for r in locks)
+    print(f"{'lockstep sim s per wall s, median':<34}{speeds[len(speeds) // 2]:>12.2f}  "
+          f"pool square 0.2 m/s, {lock['duration_s']:.0f} s, {len(locks)} runs "
+          f"({', '.join(f'{v:.2f}' for v in speeds)}), MSE {[round(v, 4) for v in lock['mse']]}"
+          f"{' in every run' if same else ' (runs differ!)'}")
     t = rt["timing"]
     st = t.get("steady") or {}
     for label, part in (("whole loop", t), (f"steady, from {st.get('after_s', 0):.0f} s", st)):

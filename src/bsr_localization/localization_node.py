@@ -77,8 +77,9 @@ __all__ = ["LOCALIZATION_NODE_PARAMS", "NODE_NAME", "LocalizationNode",
 
 NODE_NAME = "localization"
 _IMU_BUFFER = 2000
-#: In sim-time (lockstep) mode an image waits at least this long for its IMU reading [s].
-_LOCKSTEP_IMU_WAIT_S = 1.0
+#: In sim-time (lockstep) mode an image waits at least this long for its IMU reading [s]
+#: (as long as the simulator's default lockstep wait: graph stalls of over 1 s were seen here).
+_LOCKSTEP_IMU_WAIT_S = 5.0
 #: An image waits for its IMU reading only if a reading arrived within this wall time [s].
 _IMU_ALIVE_S = 0.5
 
