@@ -44,10 +44,11 @@ zero; here it softens the *state* constraints, which keeps the QP feasible from 
   heading towards it).
 
 Both are imposed on every ``constraint_stride``-th predicted step and the last (default 2: 13
-of the 25 steps), which takes 24 rows off the QP (139 instead of 163): a cheaper KKT
-factorization and fewer ADMM iterations. The skipped steps are not bounded themselves; the
-position moves at most ``T u_cap`` = 4.3 cm between neighbours, inside the 5 cm wall margin, and
-the closed-loop tests check that the robot stays in the pool and under the speed cap.
+of the 25 steps), which takes 24 rows off the QP (with the walls: 139 rows instead of 163): a
+cheaper KKT factorization and fewer ADMM iterations. The skipped steps are not bounded
+themselves; the position moves at most ``T u_cap`` = 4.3 cm between neighbours, inside the 5 cm
+wall margin, and the closed-loop tests check that the robot stays in the pool and under the
+speed cap.
 
 ``eps`` is dimensionless: one unit is ``s_u`` = 1 cm/s of speed or ``s_w`` = 1 cm of position, so
 with rho = 10 a 1 cm/s violation costs as much as a 3 m position error held for one sample, and
