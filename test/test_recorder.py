@@ -309,6 +309,7 @@ class LiveRun:
     live: dict[str, list[tuple[float, Any]]] = field(default_factory=dict)
     kill_mono: float = 0.0
     recorder_log: str = ""
+    stall_s: float = 0.0  # longest stall of this machine in the 2 s before the kill
 
 
 @pytest.fixture(scope="module")
@@ -331,6 +332,7 @@ def live_run(tmp_path_factory):
             mp.delenv(key, raising=False)
         group = ProcessGroup(tmp / "logs", env=env)
         run = LiveRun(tmp / "full", tmp / "killed", {})
+        watch = rosproc.StallWatch()
         try:
             common = {"use_sim_time": True, "record.trajectory": "pool_line"}
             group.start_node("recorder", "bsr_ros.recorder",
@@ -366,6 +368,7 @@ def live_run(tmp_path_factory):
                                     check_procs=False)
                     os.kill(group["killed"].pid, signal.SIGKILL)
                     run.kill_mono = time.monotonic()
+                    run.stall_s = watch.worst_in(run.kill_mono - 2.0, run.kill_mono)
                     client.wait_for(lambda: launcher.poll() is not None, timeout=180,
                                     what="the launcher to finish", check_procs=False)
                     client.spin_for(0.3, check_procs=False)
@@ -380,6 +383,7 @@ def live_run(tmp_path_factory):
             assert group["recorder"].stop() == 0
             run.recorder_log = group["recorder"].output()
         finally:
+            watch.close()
             group.stop_all()
     return run
 
@@ -466,7 +470,10 @@ def test_a_sigkilled_recorder_leaves_all_but_the_last_second(live_run, tmp_path)
     gt = f"{NS}/sim/ground_truth"
     in_file = {_stamp(m.message) for m in read_recording(live_run.killed, decode=[gt]).on(gt)}
     received = live_run.live["sim/ground_truth"]
-    old = {_stamp(m) for t, m in received if t <= live_run.kill_mono - 1.0}
+    # a stall of the whole machine just before the kill also stops the recorder's flush timer:
+    # the allowance grows by it (rosproc.StallWatch; 0 on a running machine)
+    allow = 1.0 + live_run.stall_s
+    old = {_stamp(m) for t, m in received if t <= live_run.kill_mono - allow}
     late = {_stamp(m) for t, m in received if t > live_run.kill_mono + 0.2}
     assert len(old) >= 15, len(old)  # a real second of data before the cut
     assert old <= in_file, sorted(old - in_file)[:5]
@@ -476,8 +483,9 @@ def test_a_sigkilled_recorder_leaves_all_but_the_last_second(live_run, tmp_path)
     lost = len(all_before - in_file)
     rate = len(received) / (received[-1][0] - received[0][0])
     print(f"SIGKILL: {len(in_file)} ground-truth states kept, {lost} lost "
-          f"({lost / rate:.2f} s of the run at {rate:.1f} states/s wall)")
-    assert lost / rate <= 1.0
+          f"({lost / rate:.2f} s of the run at {rate:.1f} states/s wall; machine stall "
+          f"{live_run.stall_s:.2f} s)")
+    assert lost / rate <= allow
     # rosbags needs a footer; the repaired copy has one and the same content
     from rosbags.highlevel import AnyReader
 
