@@ -191,13 +191,23 @@ def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain)
         start = stamp_to_ns(trajs[0].header.stamp)
         ref = make_trajectory("pool_line", speed=0.2)
 
-        # before the start: zero wrench carrying the odometry's stamp
+        # before the start: zero wrench carrying the odometry's stamp; repeated (later stamps,
+        # still before the start) until the controller's diagnostics show it has the
+        # reference too: this client receiving the latched reference does not mean it has
         s0 = start - NS
-        odom.publish(_odom(s0, ref.x0))
-        client.wait_for(lambda: _wrench_for(wrenches, s0), timeout=10,
-                        what="the answer before the start")
-        w = _wrench_for(wrenches, s0)[0]
-        assert w.wrench.force.x == 0.0 and w.wrench.torque.z == 0.0
+        for k in range(200):
+            s0 = start - NS + k * 1_000_000
+            odom.publish(_odom(s0, ref.x0))
+            client.wait_for(lambda s0=s0: _wrench_for(wrenches, s0), timeout=10,
+                            what="the answer before the start")
+            w = _wrench_for(wrenches, s0)[0]
+            assert w.wrench.force.x == 0.0 and w.wrench.torque.z == 0.0
+            step0 = _step_diag(diags, s0)
+            client.wait_for(lambda step0=step0: step0(), timeout=5,
+                            what="the diagnostics of the answer before the start")
+            if "t_ref_s" in step0():
+                break
+        assert "t_ref_s" in step0(), "the controller never received the reference"
 
         # on the reference, at rest, 5 cm to its left: one answer per odometry, same stamp
         stamps = [start + NS + k * round(model.T * NS) for k in range(4)]
