@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike
 __all__ = [
     "DIAG_LEVELS",
     "ControllerStep",
+    "ControllerSteps",
     "controller_step",
     "make_diagnostic_array",
     "make_diagnostic_status",
@@ -323,3 +324,24 @@ def controller_step(status: Any) -> ControllerStep | None:
     except (KeyError, ValueError):
         return None
     return ControllerStep(k, vals.get("solver_status"), cm, sl, vals)
+
+
+@dataclass
+class ControllerSteps:
+    """The controller's per-step diagnostics gathered by odometry stamp [ns] (what the
+    launcher's monitor and ``bsr-report`` hand to :func:`bsr_sim.runner.run_from_stamps`).
+    A later status for a stamp replaces an earlier one."""
+
+    status: dict[int, str] = field(default_factory=dict)
+    step_ms: dict[int, float] = field(default_factory=dict)
+    slack: dict[int, float] = field(default_factory=dict)
+
+    def add(self, step: ControllerStep) -> None:
+        """Record what ``step`` says (the fields it carries)."""
+        k = step.stamp_ns
+        if step.solver_status is not None:
+            self.status[k] = step.solver_status
+        if step.compute_ms is not None:
+            self.step_ms[k] = step.compute_ms
+        if step.slack is not None:
+            self.slack[k] = step.slack

@@ -179,7 +179,7 @@ class _Monitor:
         """Decode (once, then cached until new data came) what the metrics read."""
         from rclpy.serialization import deserialize_message
 
-        from .convert import controller_step, odometry_to_state
+        from .convert import ControllerSteps, controller_step, odometry_to_state
 
         with self.lock:
             if kind in self._decoded:
@@ -198,21 +198,12 @@ class _Monitor:
                     p = deserialize_message(r, self._types["fix"]).pose.pose.position
                     out[k] = np.array([p.x, p.y])
             else:
-                status: dict[int, str] = {}
-                step_ms: dict[int, float] = {}
-                slack: dict[int, float] = {}
+                out = ControllerSteps()
                 for r in self._raw_diag:
                     for st in deserialize_message(r, self._types["diag"]).status:
                         step = controller_step(st)
-                        if step is None:
-                            continue
-                        if step.solver_status is not None:
-                            status[step.stamp_ns] = step.solver_status
-                        if step.compute_ms is not None:
-                            step_ms[step.stamp_ns] = step.compute_ms
-                        if step.slack is not None:
-                            slack[step.stamp_ns] = step.slack
-                out = (status, step_ms, slack)
+                        if step is not None:
+                            out.add(step)
             self._decoded[kind] = out
             return out
 
@@ -234,17 +225,17 @@ class _Monitor:
     @property
     def status(self) -> dict[int, str]:
         """Solver status by stamp [ns] (the controller's per-step diagnostics)."""
-        return self._view("diag")[0]
+        return self._view("diag").status
 
     @property
     def step_ms(self) -> dict[int, float]:
         """Controller compute time by stamp [ms]."""
-        return self._view("diag")[1]
+        return self._view("diag").step_ms
 
     @property
     def slack(self) -> dict[int, float]:
         """MPC slack by stamp."""
-        return self._view("diag")[2]
+        return self._view("diag").slack
 
     def timing_stats(self, realtime: bool, period_s: float,
                      settle_s: float = STEADY_AFTER_S) -> dict[str, Any]:

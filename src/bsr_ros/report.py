@@ -66,7 +66,13 @@ from bsr_sim.runner import (
     write_outputs,
 )
 
-from .convert import controller_step, odometry_to_state, quaternion_to_yaw, stamp_to_ns
+from .convert import (
+    ControllerSteps,
+    controller_step,
+    odometry_to_state,
+    quaternion_to_yaw,
+    stamp_to_ns,
+)
 from .recorder import (
     METADATA_NAME,
     Recording,
@@ -239,9 +245,7 @@ def analyze_recording(rec: Recording, *, label: str | None = None,
         w = m.message.wrench
         wrench.setdefault(stamp_to_ns(m.message.header.stamp),
                           np.array([w.force.x, w.torque.z]))
-    status: dict[int, str] = {}
-    step_ms: dict[int, float] = {}
-    slack: dict[int, float] = {}
+    steps = ControllerSteps()
     controller = ""
     loc_values: dict[str, str] = {}
     for m in rec.on("/diagnostics"):
@@ -251,14 +255,8 @@ def analyze_recording(rec: Recording, *, label: str | None = None,
             step = controller_step(st)
             if step is None:
                 continue
-            k = step.stamp_ns
             controller = controller or step.values.get("controller", "")
-            if step.solver_status is not None:
-                status[k] = step.solver_status
-            if step.compute_ms is not None:
-                step_ms[k] = step.compute_ms
-            if step.slack is not None:
-                slack[k] = step.slack
+            steps.add(step)
 
     # the tracked window [start, start + duration)
     if duration is None:
@@ -272,8 +270,8 @@ def analyze_recording(rec: Recording, *, label: str | None = None,
         raise ReportError(f"'{where}': no sample after the reference start (duration "
                           f"{duration} s)")
     trajectory = meta.get("trajectory") or "reference"
-    run = run_from_stamps(gt, wrench, status, step_ms, slack, start, duration,
-                          lambda t: _sample_reference(ref_t, ref_x, t), model,
+    run = run_from_stamps(gt, wrench, steps.status, steps.step_ms, steps.slack, start,
+                          duration, lambda t: _sample_reference(ref_t, ref_x, t), model,
                           controller or "unknown", trajectory)
     row = metrics(run)
 
