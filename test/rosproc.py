@@ -88,9 +88,20 @@ class StallWatch:
                 self.gaps.append((last, now))
             last = now
 
+    #: A stall this long [s] spoils a measurement ...
+    SPOILS_S = 0.1
+    #: ... when it overlaps the measured interval or this long [s] before it.
+    LEAD_S = 0.3
+
     def worst_in(self, t0: float, t1: float) -> float:
         """Longest recorded stall overlapping ``[t0, t1]`` (monotonic) [s]; 0 if none."""
         return max((b - a for a, b in self.gaps if a <= t1 and b >= t0), default=0.0)
+
+    def spoiled(self, t0: float, t1: float) -> float:
+        """The stall [s] that spoils a measurement of ``[t0, t1]`` (monotonic): the longest one
+        of at least ``SPOILS_S`` overlapping it or the ``LEAD_S`` before it; 0 if none."""
+        worst = self.worst_in(t0 - self.LEAD_S, t1)
+        return worst if worst >= self.SPOILS_S else 0.0
 
     def close(self) -> None:
         self._stop.set()

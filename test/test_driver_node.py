@@ -183,10 +183,10 @@ def test_killed_command_source_brings_thrusters_to_neutral(ros_domain, node_proc
                                             what="a neutral command after the kill",
                                             check_procs=False)
                 latency = t_neutral - t_kill
-                stall = watch.worst_in(t_kill - 0.3, t_neutral)
+                stall = watch.spoiled(t_kill, t_neutral)
                 print(f"kill -> neutral command received: {latency * 1e3:.1f} ms "
                       f"(timeout {timeout_s * 1e3:.0f} ms; machine stall {stall * 1e3:.0f} ms)")
-                if latency <= timeout_s + 0.050 or stall < 0.1:
+                if latency <= timeout_s + 0.050 or not stall:
                     break
         finally:
             watch.close()

@@ -203,8 +203,8 @@ def test_killing_the_controller_brings_the_thrusters_to_neutral(ros_domain, node
             t_kill, t_neutral = _kill_controller_and_wait_for_neutral(ros_domain, node_procs,
                                                                       tmp_path)
             delay = t_neutral - t_kill
-            stall = watch.worst_in(t_kill - 0.3, t_neutral)
-            if delay <= 0.25 + 0.05 or stall < 0.1:
+            stall = watch.spoiled(t_kill, t_neutral)
+            if delay <= 0.25 + 0.05 or not stall:
                 break
             print(f"attempt {attempt + 1}: neutral after {delay:.3f} s, but the machine stalled "
                   f"for {stall:.3f} s meanwhile; measuring again")
