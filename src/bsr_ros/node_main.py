@@ -7,7 +7,9 @@
 
 :func:`run` initialises rclpy, builds the node, prints ``"<node>: ready"`` on stdout (the
 line :func:`bsr_ros.procs.ProcessGroup.wait_ready` waits for) and spins until Ctrl-C /
-SIGTERM / an external shutdown, or until a callback raises :class:`NodeExit`.
+SIGTERM / an external shutdown, or until a callback raises :class:`NodeExit`. The spin is
+:func:`bsr_ros.spin.spin` (one reused wait set); ``BSR_EXECUTOR=rclpy`` in the environment
+selects rclpy's ``SingleThreadedExecutor`` instead, for comparison.
 
 Exit status: 0 after a shutdown request or ``NodeExit(0)``; 2 when the node cannot start
 (a :class:`bsr_model.config.ConfigError` or any other error while parsing the arguments or
@@ -17,6 +19,7 @@ otherwise (1 for runtime failures such as a model divergence, with its line on s
 
 from __future__ import annotations
 
+import os
 import sys
 import traceback
 from collections.abc import Callable, Sequence
@@ -25,6 +28,7 @@ from typing import Any
 from bsr_model.config import ConfigError
 
 from .procs import EXIT_CONFIG, EXIT_FAILURE, ready_line
+from .spin import spin
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILURE", "NodeExit", "run"]
 
@@ -96,7 +100,10 @@ def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
         label = node.get_name()
         print(ready_line(label), flush=True)
         try:
-            rclpy.spin(node)
+            if os.environ.get("BSR_EXECUTOR", "lean") == "rclpy":
+                rclpy.spin(node)  # rclpy's own executor, for comparison (bench/graph.py)
+            else:
+                spin(node)
         except NodeExit as done:
             code = done.code
             if done.message:

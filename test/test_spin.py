@@ -1,0 +1,181 @@
+"""The lean spin every node process runs (:mod:`bsr_ros.spin`), over real DDS.
+
+References: the messages and requests the test itself sends (order, count, contents), the
+steady clock for a timer's period, the rcl parameter services' contract for a node that is
+spun by the lean loop in another process, and the exit status and time of a node process
+sent SIGINT.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rclpy")
+
+import rclpy  # noqa: E402
+import rosproc  # noqa: E402
+from rcl_interfaces.srv import GetParameters  # noqa: E402
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from std_msgs.msg import Int32  # noqa: E402
+
+from bsr_ros.spin import LeanSpinner  # noqa: E402
+
+pytestmark = pytest.mark.timeout(60)
+ros_domain = rosproc.ros_domain  # fixtures
+node_procs = rosproc.node_procs
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class _Pair:
+    """A node spun by a LeanSpinner on a thread, and a test node on rclpy's executor."""
+
+    def __init__(self) -> None:
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("lean_under_test", context=self.context)
+        self.peer = rclpy.create_node("lean_peer", context=self.context)
+        self.exe = SingleThreadedExecutor(context=self.context)
+        self.exe.add_node(self.peer)
+        self.spinner = LeanSpinner(self.node, sigint=False)
+        self.error: BaseException | None = None
+        self.ended = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self.spinner.spin(0.05)
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:  # noqa: BLE001 - reported by the test
+            self.error = exc
+        finally:
+            self.ended.set()
+
+    def wait_for(self, predicate, timeout: float, what: str) -> None:  # noqa: ANN001
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if self.error is not None:
+                raise AssertionError(f"spinner failed: {self.error!r}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            self.exe.spin_once(timeout_sec=0.02)
+
+    def close(self) -> None:
+        self.context.try_shutdown()
+        self.ended.wait(5.0)
+        self.spinner.destroy()
+
+
+@pytest.fixture
+def pair(ros_domain):  # noqa: ANN001, ANN201
+    p = _Pair()
+    yield p
+    p.close()
+
+
+def test_messages_timer_service_and_entity_changes(pair: _Pair) -> None:
+    got_a: list[int] = []
+    got_b: list[int] = []
+    ticks: list[float] = []
+    node = pair.node
+
+    def on_b(msg: Int32) -> None:
+        got_b.append(msg.data)
+
+    def on_a(msg: Int32) -> None:
+        got_a.append(msg.data)
+        if msg.data == 9:  # a callback changes the node's entities: the loop must follow
+            node.destroy_subscription(sub_a[0])
+            node.create_subscription(Int32, "lean_b", on_b, QOS)
+
+    sub_a = [node.create_subscription(Int32, "lean_a", on_a, QOS)]
+    steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
+    node.create_timer(0.05, lambda: ticks.append(time.monotonic()), clock=steady)
+    node.declare_parameter("answer", 42)
+    pair.start()
+
+    pub_a = pair.peer.create_publisher(Int32, "lean_a", QOS)
+    pub_b = pair.peer.create_publisher(Int32, "lean_b", QOS)
+    pair.wait_for(lambda: pub_a.get_subscription_count() >= 1, 10.0, "the subscription")
+    for i in range(10):
+        pub_a.publish(Int32(data=i))
+    pair.wait_for(lambda: len(got_a) >= 10, 10.0, "ten messages on lean_a")
+    assert got_a == list(range(10))  # all of them, in order, once each
+    pair.wait_for(lambda: pub_b.get_subscription_count() >= 1, 10.0, "the new subscription")
+    pair.wait_for(lambda: pub_a.get_subscription_count() == 0, 10.0, "the destroyed one gone")
+    for i in range(5):
+        pub_b.publish(Int32(data=100 + i))
+    pub_a.publish(Int32(data=-1))  # nobody listens any more
+    pair.wait_for(lambda: len(got_b) >= 5, 10.0, "five messages on lean_b")
+    assert got_b == [100, 101, 102, 103, 104]
+    assert got_a == list(range(10))
+
+    # the node's parameter service, served by the lean loop
+    cli = pair.peer.create_client(GetParameters, "/lean_under_test/get_parameters")
+    pair.wait_for(cli.service_is_ready, 10.0, "the parameter service")
+    fut = cli.call_async(GetParameters.Request(names=["answer"]))
+    pair.wait_for(fut.done, 10.0, "the parameter reply")
+    assert fut.result().values[0].integer_value == 42
+
+    # the steady-clock timer: about 20 Hz over the test
+    n0 = len(ticks)
+    t0 = time.monotonic()
+    pair.wait_for(lambda: len(ticks) >= n0 + 10, 10.0, "ten timer ticks")
+    period = (time.monotonic() - t0) / 10
+    assert 0.04 <= period <= 0.2, period
+    assert pair.error is None
+
+
+def test_coroutine_callback_runs_to_completion(pair: _Pair) -> None:
+    done: list[int] = []
+
+    async def on_msg(msg: Int32) -> None:
+        done.append(msg.data)
+
+    pair.node.create_subscription(Int32, "lean_c", on_msg, QOS)
+    pair.start()
+    pub = pair.peer.create_publisher(Int32, "lean_c", QOS)
+    pair.wait_for(lambda: pub.get_subscription_count() >= 1, 10.0, "the subscription")
+    pub.publish(Int32(data=7))
+    pair.wait_for(lambda: done == [7], 10.0, "the coroutine callback")
+
+
+def test_shutdown_ends_the_spin(pair: _Pair) -> None:
+    pair.start()
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    pair.context.try_shutdown()
+    assert pair.ended.wait(2.0), "the spin did not end after the context shut down"
+    assert time.monotonic() - t0 < 1.0
+    assert pair.error is None
+
+
+def test_node_process_answers_parameters_and_stops_on_sigint(ros_domain, node_procs,
+                                                             tmp_path) -> None:
+    """A real node process (the thruster driver) on the lean loop: its parameter service
+    answers over DDS, and SIGINT ends it at once with exit status 0."""
+    cfg = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+    proc = node_procs.start_node("thruster_driver", "bsr_thrusters.driver_node",
+                                 params_files=[cfg])
+    node_procs.wait_ready("thruster_driver", timeout=30)
+    with rosproc.RosTestClient(ros_domain, node_procs) as client:
+        cli = client.node.create_client(GetParameters, "/bsr/thruster_driver/get_parameters")
+        client.wait_for(cli.service_is_ready, 15.0, "the driver's parameter service")
+        fut = cli.call_async(GetParameters.Request(names=["driver.cmd_timeout_s"]))
+        client.wait_for(fut.done, 10.0, "the parameter reply")
+        assert fut.result().values[0].double_value == pytest.approx(0.25)
+    t0 = time.monotonic()
+    proc.popen.send_signal(signal.SIGINT)
+    code = proc.popen.wait(timeout=5.0)
+    assert code == 0
+    assert time.monotonic() - t0 < 2.0
