@@ -15,9 +15,11 @@ Publishes
 
     * one status per answered odometry, message = what was done ("tracking", "waiting for
       the start ...", "invalid odometry ...", "solver status ... neutral fallback ..."),
-      values ``stamp_ns`` (the odometry stamp, integer ns), ``t_ref_s``, and when the
-      controller ran ``solver_status``, ``applied``, ``iterations``, ``slack``,
-      ``compute_ms``, ``qp_ms``, ``clipped`` (``applied = zero`` when it did not);
+      values ``stamp_ns`` (the odometry stamp, integer ns), ``t_ref_s``, ``fu_n`` and
+      ``fr_nm`` (the wrench published on ``cmd/wrench`` for it, exact: Python ``repr`` of
+      the doubles), and when the controller ran ``solver_status``, ``applied``,
+      ``iterations``, ``slack``, ``compute_ms``, ``qp_ms``, ``clipped`` (``applied = zero``
+      when it did not);
     * a summary every ``controller.diagnostics_period_s`` (steady clock) and at once when the
       odometry goes stale: counters (answered, repeated_stamp, ignored_old_stamp,
       invalid_odometry, stale_events, fallback_plan, fallback_neutral, before_start,
@@ -311,6 +313,8 @@ class ControllerNode(Node):
                                   message: str) -> None:
         """One status per answered odometry: what was done for the odometry ``stamp_ns``."""
         values: dict[str, Any] = {"stamp_ns": stamp_ns, "controller": self.settings.type}
+        if self._last_wrench is not None:  # as strings: the 6-digit float format would round
+            values["fu_n"], values["fr_nm"] = (repr(v) for v in self._last_wrench)
         if self.reference is not None:
             values["t_ref_s"] = (stamp_ns - self.ref_start_ns) / _NS
         if info is not None:

@@ -335,10 +335,19 @@ class ControllerSteps:
     status: dict[int, str] = field(default_factory=dict)
     step_ms: dict[int, float] = field(default_factory=dict)
     slack: dict[int, float] = field(default_factory=dict)
+    #: the wrench ``[Fu, Fr]`` the controller published for the stamp (first status wins:
+    #: a later one for the same stamp answers a repeated measurement with the same wrench)
+    wrench: dict[int, np.ndarray] = field(default_factory=dict)
 
     def add(self, step: ControllerStep) -> None:
         """Record what ``step`` says (the fields it carries)."""
         k = step.stamp_ns
+        if k not in self.wrench and "fu_n" in step.values and "fr_nm" in step.values:
+            try:
+                self.wrench[k] = np.array([float(step.values["fu_n"]),
+                                           float(step.values["fr_nm"])])
+            except ValueError:
+                pass
         if step.solver_status is not None:
             self.status[k] = step.solver_status
         if step.compute_ms is not None:

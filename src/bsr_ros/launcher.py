@@ -41,6 +41,7 @@ from bsr_sim.runner import (
 )
 
 from .procs import ProcessDiedError, ProcessGroup, single_thread_math_env
+from .spin import LeanSpinner
 
 __all__ = ["SIM_NODES", "default_config", "main"]
 
@@ -84,7 +85,7 @@ class _Monitor:
     def __init__(self, namespace: str = "/bsr", command_timing: bool = True) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseWithCovarianceStamped, WrenchStamped
+        from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Odometry
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
@@ -93,7 +94,7 @@ class _Monitor:
         from .qos import latched_qos
 
         self._rclpy = rclpy
-        self._types = {"gt": Odometry, "wrench": WrenchStamped, "fix": PoseWithCovarianceStamped,
+        self._types = {"gt": Odometry, "fix": PoseWithCovarianceStamped,
                        "diag": DiagnosticArray}
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
@@ -103,7 +104,6 @@ class _Monitor:
         self.ref_start_ns: int | None = None
         self.lock = threading.RLock()  # the decoded views take it inside metric code holding it
         self._raw_gt: dict[int, bytes] = {}      # latest per stamp
-        self._raw_wrench: dict[int, bytes] = {}  # first per stamp (the answer; later: repeats)
         self._raw_fix: dict[int, bytes] = {}     # latest per stamp
         self._raw_diag: list[bytes] = []
         self._decoded: dict[str, Any] = {}
@@ -111,7 +111,6 @@ class _Monitor:
         self.cmd_rx_ns: dict[int, int] = {}
         n = self.node
         n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep, raw=True)
-        n.create_subscription(WrenchStamped, "cmd/wrench", self._on_wrench, deep, raw=True)
         n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
                               latched_qos())
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep, raw=True)
@@ -119,8 +118,7 @@ class _Monitor:
             n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep, raw=True)
         n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
                               deep, raw=True)
-        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(n)
+        self._spinner = LeanSpinner(n, sigint=False)
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._stop = False
         self._thread.start()
@@ -130,8 +128,13 @@ class _Monitor:
         return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
     def _spin(self) -> None:
-        while not self._stop and self._rclpy.ok(context=self.context):
-            self.executor.spin_once(timeout_sec=0.05)
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            while not self._stop and self._rclpy.ok(context=self.context):
+                self._spinner.spin_once(0.05)
+        except ExternalShutdownException:
+            pass
 
     def _key(self, raw: bytes, kind: str) -> int | None:
         k = _stamp_of_cdr(raw)
@@ -148,13 +151,6 @@ class _Monitor:
             self._raw_gt[k] = raw
             self.gt_wall.setdefault(k, now)
             self._decoded.pop("gt", None)
-
-    def _on_wrench(self, raw: bytes) -> None:
-        k = self._key(raw, "wrench")
-        with self.lock:
-            if k not in self._raw_wrench:
-                self._raw_wrench[k] = raw
-                self._decoded.pop("wrench", None)
 
     def _on_cmd(self, raw: bytes) -> None:
         now = time.time_ns()
@@ -187,11 +183,6 @@ class _Monitor:
             if kind == "gt":
                 out: Any = {k: odometry_to_state(deserialize_message(r, self._types["gt"]))
                             for k, r in self._raw_gt.items()}
-            elif kind == "wrench":
-                out = {}
-                for k, r in self._raw_wrench.items():
-                    m = deserialize_message(r, self._types["wrench"])
-                    out[k] = np.array([m.wrench.force.x, m.wrench.torque.z])
             elif kind == "fix":
                 out = {}
                 for k, r in self._raw_fix.items():
@@ -214,8 +205,10 @@ class _Monitor:
 
     @property
     def wrench(self) -> dict[int, np.ndarray]:
-        """The controller's answer ``[Fu, Fr]`` by stamp [ns]."""
-        return self._view("wrench")
+        """The controller's answer ``[Fu, Fr]`` by stamp [ns] (carried, exactly, by its
+        per-step diagnostics: one delivery per step less than a ``cmd/wrench`` subscription,
+        whose every publish pays for each subscriber on the loop's critical path)."""
+        return self._view("diag").wrench
 
     @property
     def fix(self) -> dict[int, np.ndarray]:
@@ -315,6 +308,7 @@ class _Monitor:
     def close(self) -> None:
         self._stop = True
         self._thread.join(timeout=2.0)
+        self._spinner.destroy()
         self.node.destroy_node()
         self._rclpy.try_shutdown(context=self.context)
 

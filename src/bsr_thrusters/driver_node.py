@@ -233,7 +233,8 @@ class DriverNode(Node):
         applied.wrench.torque.z = float(wrench[1])
         self._send_link(pulses, thrusts)
         self._pub_cmd.publish(cmd)
-        self._pub_pwm.publish(pwm)
+        if self._pub_pwm.get_subscription_count():  # nobody on the loop reads it
+            self._pub_pwm.publish(pwm)
         self._pub_applied.publish(applied)
 
     def _send_link(self, pulses: np.ndarray, thrusts: np.ndarray) -> None:
