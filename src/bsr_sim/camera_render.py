@@ -178,7 +178,8 @@ class TopDownRenderer:
         return cv2.GaussianBlur(img, (0, 0), self.settings.blur_sigma_px,
                                 borderType=cv2.BORDER_REPLICATE)
 
-    def render(self, pose: ArrayLike, noise: bool = True) -> NDArray:
+    def render(self, pose: ArrayLike, noise: bool = True,
+               out: NDArray | None = None) -> NDArray:
         """One frame with the robot at ``pose``.
 
         Parameters
@@ -187,11 +188,14 @@ class TopDownRenderer:
             ``[x, y, theta]`` of the robot (marker centre) in ``pool`` [m, m, rad].
         noise : bool
             Add the configured pixel noise (``False`` for a noise-free frame).
+        out : ndarray, shape (height, width), uint8, C-contiguous, optional
+            Draw the frame into this array (e.g. a view of a message's buffer) instead of a
+            new one: the same pixels, without allocating and copying a frame per call.
 
         Returns
         -------
         ndarray, shape (height, width), uint8
-            mono8 image.
+            mono8 image (``out`` when given).
         """
         p = np.asarray(pose, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
@@ -199,7 +203,15 @@ class TopDownRenderer:
         x, y, th = p
         s, m = self.settings, self.marker
         z = self.camera.settings.marker_height_m
-        img = self._background.copy()
+        if out is None:
+            img = self._background.copy()
+        else:
+            if (out.shape != self._background.shape or out.dtype != np.uint8
+                    or not out.flags.c_contiguous):
+                raise ValueError(f"out must be a C-contiguous uint8 array of shape "
+                                 f"{self._background.shape}, got {out.dtype} {out.shape}")
+            img = out
+            np.copyto(img, self._background)
         hx = x + m.hole_offset_m * math.cos(th)
         hy = y + m.hole_offset_m * math.sin(th)
         # the three outlines projected in one call: robot top, marker disc, hole
@@ -233,5 +245,5 @@ class TopDownRenderer:
             h, w = img.shape
             oy = int(self._rng.integers(0, h + 1))
             ox = int(self._rng.integers(0, w + 1))
-            img = cv2.add(img, self._noise[oy:oy + h, ox:ox + w], dtype=cv2.CV_8U)
+            img = cv2.add(img, self._noise[oy:oy + h, ox:ox + w], dst=img, dtype=cv2.CV_8U)
         return img

@@ -32,6 +32,7 @@ an ERROR diagnostic and exits 1 with the reason.
 
 from __future__ import annotations
 
+import array
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -136,6 +137,17 @@ class CameraSeam:
         self._info = CameraInfo(**camera.to_camera_info())
         self._info.header.frame_id = "camera"
         self._pub_image = node.create_publisher(Image, "camera/image_raw", sensor_qos(2))
+        # one image message, rendered into in place: publishing copies it, so the frame
+        # needs no new array, no tobytes() and no array.array conversion per step
+        h, w = camera.height, camera.width
+        msg = Image()
+        msg.header.frame_id = "camera"
+        msg.height, msg.width, msg.step = int(h), int(w), int(w)
+        msg.encoding = "mono8"
+        msg.is_bigendian = 0
+        msg.data = array.array("B", bytes(int(h) * int(w)))
+        self._image_msg = msg
+        self._image_px = np.frombuffer(msg.data, dtype=np.uint8).reshape(int(h), int(w))
         self._pub_info = node.create_publisher(CameraInfo, "camera/camera_info", sensor_qos())
 
     def publishers(self) -> list[Any]:
@@ -154,15 +166,9 @@ class CameraSeam:
             self._pub_image.publish(self._last[1])
             self._pub_info.publish(self._info)
             return
-        img = self._renderer.render(state[:3])
-        msg = Image()
+        msg = self._image_msg
+        self._renderer.render(state[:3], out=self._image_px)  # into the message's buffer
         msg.header.stamp = stamp
-        msg.header.frame_id = "camera"
-        msg.height, msg.width = int(img.shape[0]), int(img.shape[1])
-        msg.encoding = "mono8"
-        msg.is_bigendian = 0
-        msg.step = int(img.shape[1])
-        msg.data = img.tobytes()
         self._info.header.stamp = stamp
         self._pub_image.publish(msg)
         self._pub_info.publish(self._info)
