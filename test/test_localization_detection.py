@@ -224,6 +224,31 @@ def test_renderer_is_seeded_and_adds_the_configured_noise() -> None:
     assert np.std(diff) == pytest.approx(6.0, rel=0.05)
 
 
+def test_prepared_frames_are_the_clean_frame_plus_their_noise_window() -> None:
+    """prepare() (scene and noise, before the pose is known) then draw() (the robot) gives
+    exactly the noise-free frame plus the frame's window of the noise field, saturated to
+    uint8, over the whole image, the robot included; render() is the same two steps."""
+    cam = CameraModel()
+    s = RenderSettings(noise_std=6.0, blur_sigma_px=0.6)
+    clean = TopDownRenderer(cam, settings=RenderSettings(noise_std=0.0, blur_sigma_px=0.6))
+    r = TopDownRenderer(cam, settings=s, seed=5)
+    twin = TopDownRenderer(cam, settings=s, seed=5)
+    buf = np.zeros(SIZE, np.uint8)
+    h, w = SIZE
+    # centre, a corner of the pool, near the image edge, outside the camera's view
+    for pose in ([2.0, 1.25, 0.4], [0.2, 0.2, -2.0], [4.1, 2.6, 1.0], [-9.0, -9.0, 0.0]):
+        frame = r.prepare(out=buf)
+        assert frame.pixels is buf and frame.noise_at is not None
+        img = r.draw(pose, frame)
+        oy, ox = frame.noise_at
+        window = r._noise[oy:oy + h, ox:ox + w].astype(int)  # the field drawn at construction
+        ref = np.clip(clean.render(pose, noise=False).astype(int) + window, 0, 255)
+        np.testing.assert_array_equal(img, ref.astype(np.uint8))
+        np.testing.assert_array_equal(twin.render(pose), img)
+    with pytest.raises(ValueError, match="out must be"):
+        r.prepare(out=np.zeros((10, 10), np.uint8))
+
+
 def test_render_and_detect_are_fast() -> None:
     cam = CameraModel()
     r = TopDownRenderer(cam, seed=0)

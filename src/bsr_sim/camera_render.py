@@ -40,7 +40,7 @@ from bsr_localization.camera import POOL_DEPTH_M, POOL_LENGTH_M, POOL_WIDTH_M, C
 from bsr_localization.detection import MarkerGeometry
 from bsr_model.config import Param, validate
 
-__all__ = ["RENDER_PARAMS", "RenderSettings", "TopDownRenderer"]
+__all__ = ["RENDER_PARAMS", "Frame", "RenderSettings", "TopDownRenderer"]
 
 #: Declared renderer parameters.
 RENDER_PARAMS: tuple[Param, ...] = (
@@ -120,6 +120,22 @@ def _rectangle(x0: float, y0: float, x1: float, y1: float, z: float,
     return np.column_stack([xs, ys, np.full(xs.size, z)])
 
 
+@dataclass
+class Frame:
+    """A frame being rendered (:meth:`TopDownRenderer.prepare`, then ``draw``).
+
+    Attributes
+    ----------
+    pixels : ndarray, shape (height, width), uint8
+        The mono8 image.
+    noise_at : tuple of int or None
+        ``(row, column)`` of the frame's window into the noise field (None: no noise).
+    """
+
+    pixels: NDArray
+    noise_at: tuple[int, int] | None
+
+
 class TopDownRenderer:
     """Render the global camera's view of the pool with the robot at a given pose.
 
@@ -178,9 +194,98 @@ class TopDownRenderer:
         return cv2.GaussianBlur(img, (0, 0), self.settings.blur_sigma_px,
                                 borderType=cv2.BORDER_REPLICATE)
 
+    def prepare(self, out: NDArray | None = None, noise: bool = True) -> Frame:
+        """The scene without the robot, noise included: the first half of a frame.
+
+        Everything of a frame that does not depend on the robot's pose (copying the static
+        scene and adding the pixel noise, the bulk of a frame's memory traffic) can so be
+        done before the pose is known; :meth:`draw` finishes it. Frames come out exactly as
+        from :meth:`render`, which draws the same noise window per frame in the same order.
+
+        Parameters
+        ----------
+        out : ndarray, shape (height, width), uint8, C-contiguous, optional
+            The frame's pixels (e.g. a view of a message's buffer); a new array if None.
+        noise : bool
+            Add the configured pixel noise.
+        """
+        bg = self._background
+        if out is None:
+            out = np.empty_like(bg)
+        elif out.shape != bg.shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous uint8 array of shape {bg.shape}, "
+                             f"got {out.dtype} {out.shape}")
+        if noise and self._noise is not None:
+            h, w = bg.shape
+            oy = int(self._rng.integers(0, h + 1))
+            ox = int(self._rng.integers(0, w + 1))
+            cv2.add(bg, self._noise[oy:oy + h, ox:ox + w], dst=out, dtype=cv2.CV_8U)
+            return Frame(out, (oy, ox))
+        np.copyto(out, bg)
+        return Frame(out, None)
+
+    def draw(self, pose: ArrayLike, frame: Frame) -> NDArray:
+        """Draw the robot at ``pose`` into a frame from :meth:`prepare`; its pixels.
+
+        Parameters
+        ----------
+        pose : array_like, shape (3,)
+            ``[x, y, theta]`` of the robot (marker centre) in ``pool`` [m, m, rad].
+        frame : Frame
+            From :meth:`prepare`, not drawn into yet.
+        """
+        x, y, th = self._pose(pose)
+        img = frame.pixels
+        s, m = self.settings, self.marker
+        z = self.camera.settings.marker_height_m
+        hx = x + m.hole_offset_m * math.cos(th)
+        hy = y + m.hole_offset_m * math.sin(th)
+        # the three outlines projected in one call: robot top, marker disc, hole
+        n = _CIRCLE_VERTICES
+        outlines = np.vstack([_circle(x, y, s.robot_radius_m, z), _circle(x, y, m.radius_m, z),
+                              _circle(hx, hy, m.hole_radius_m, z, 64)])
+        allpx = self.camera.project(outlines)
+        robot_px, marker_px, hole_px = allpx[:n], allpx[n:2 * n], allpx[2 * n:]
+        bpx = robot_px if s.robot_radius_m >= m.radius_m else marker_px
+        if not np.all(np.isfinite(bpx)):
+            return img
+        h, w = img.shape
+        pad = self._margin + 2
+        u0 = max(int(math.floor(bpx[:, 0].min())) - pad, 0)
+        v0 = max(int(math.floor(bpx[:, 1].min())) - pad, 0)
+        u1 = min(int(math.ceil(bpx[:, 0].max())) + pad + 1, w)
+        v1 = min(int(math.ceil(bpx[:, 1].max())) + pad + 1, h)
+        if u1 <= u0 or v1 <= v0:
+            return img
+        # redraw a patch larger by the blur margin, blur it, paste its inner part (with the
+        # frame's noise window over it, as over the rest of the frame)
+        e = self._margin
+        pu0, pv0 = max(u0 - e, 0), max(v0 - e, 0)
+        pu1, pv1 = min(u1 + e, w), min(v1 + e, h)
+        patch = self._raw[pv0:pv1, pu0:pu1].copy()
+        off = (pu0, pv0)
+        if s.robot_radius_m > 0:
+            self._fill(patch, outlines[:n], s.robot_level, off, robot_px)
+        self._fill(patch, outlines[n:2 * n], s.marker_level, off, marker_px)
+        self._fill(patch, outlines[2 * n:], s.robot_level, off, hole_px)
+        inner = self._blur(patch)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+        if frame.noise_at is not None:
+            oy, ox = frame.noise_at
+            inner = cv2.add(inner, self._noise[oy + v0:oy + v1, ox + u0:ox + u1],
+                            dtype=cv2.CV_8U)
+        img[v0:v1, u0:u1] = inner
+        return img
+
+    @staticmethod
+    def _pose(pose: ArrayLike) -> NDArray:
+        p = np.asarray(pose, dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"pose must be a finite [x, y, theta], got {pose!r}")
+        return p
+
     def render(self, pose: ArrayLike, noise: bool = True,
                out: NDArray | None = None) -> NDArray:
-        """One frame with the robot at ``pose``.
+        """One frame with the robot at ``pose`` (:meth:`prepare`, then :meth:`draw`).
 
         Parameters
         ----------
@@ -197,53 +302,5 @@ class TopDownRenderer:
         ndarray, shape (height, width), uint8
             mono8 image (``out`` when given).
         """
-        p = np.asarray(pose, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"pose must be a finite [x, y, theta], got {pose!r}")
-        x, y, th = p
-        s, m = self.settings, self.marker
-        z = self.camera.settings.marker_height_m
-        if out is None:
-            img = self._background.copy()
-        else:
-            if (out.shape != self._background.shape or out.dtype != np.uint8
-                    or not out.flags.c_contiguous):
-                raise ValueError(f"out must be a C-contiguous uint8 array of shape "
-                                 f"{self._background.shape}, got {out.dtype} {out.shape}")
-            img = out
-            np.copyto(img, self._background)
-        hx = x + m.hole_offset_m * math.cos(th)
-        hy = y + m.hole_offset_m * math.sin(th)
-        # the three outlines projected in one call: robot top, marker disc, hole
-        n = _CIRCLE_VERTICES
-        outlines = np.vstack([_circle(x, y, s.robot_radius_m, z), _circle(x, y, m.radius_m, z),
-                              _circle(hx, hy, m.hole_radius_m, z, 64)])
-        allpx = self.camera.project(outlines)
-        robot_px, marker_px, hole_px = allpx[:n], allpx[n:2 * n], allpx[2 * n:]
-        bpx = robot_px if s.robot_radius_m >= m.radius_m else marker_px
-        if np.all(np.isfinite(bpx)):
-            h, w = img.shape
-            pad = self._margin + 2
-            u0 = max(int(math.floor(bpx[:, 0].min())) - pad, 0)
-            v0 = max(int(math.floor(bpx[:, 1].min())) - pad, 0)
-            u1 = min(int(math.ceil(bpx[:, 0].max())) + pad + 1, w)
-            v1 = min(int(math.ceil(bpx[:, 1].max())) + pad + 1, h)
-            if u1 > u0 and v1 > v0:
-                # redraw a patch larger by the blur margin, blur it, paste its inner part
-                e = self._margin
-                pu0, pv0 = max(u0 - e, 0), max(v0 - e, 0)
-                pu1, pv1 = min(u1 + e, w), min(v1 + e, h)
-                patch = self._raw[pv0:pv1, pu0:pu1].copy()
-                off = (pu0, pv0)
-                if s.robot_radius_m > 0:
-                    self._fill(patch, outlines[:n], s.robot_level, off, robot_px)
-                self._fill(patch, outlines[n:2 * n], s.marker_level, off, marker_px)
-                self._fill(patch, outlines[2 * n:], s.robot_level, off, hole_px)
-                patch = self._blur(patch)
-                img[v0:v1, u0:u1] = patch[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
-        if noise and self._noise is not None:
-            h, w = img.shape
-            oy = int(self._rng.integers(0, h + 1))
-            ox = int(self._rng.integers(0, w + 1))
-            img = cv2.add(img, self._noise[oy:oy + h, ox:ox + w], dst=img, dtype=cv2.CV_8U)
-        return img
+        self._pose(pose)  # an invalid pose draws no noise window
+        return self.draw(pose, self.prepare(out, noise))

@@ -137,17 +137,22 @@ class CameraSeam:
         self._info = CameraInfo(**camera.to_camera_info())
         self._info.header.frame_id = "camera"
         self._pub_image = node.create_publisher(Image, "camera/image_raw", sensor_qos(2))
-        # one image message, rendered into in place: publishing copies it, so the frame
-        # needs no new array, no tobytes() and no array.array conversion per step
-        h, w = camera.height, camera.width
-        msg = Image()
-        msg.header.frame_id = "camera"
-        msg.height, msg.width, msg.step = int(h), int(w), int(w)
-        msg.encoding = "mono8"
-        msg.is_bigendian = 0
-        msg.data = array.array("B", bytes(int(h) * int(w)))
-        self._image_msg = msg
-        self._image_px = np.frombuffer(msg.data, dtype=np.uint8).reshape(int(h), int(w))
+        # two image messages, rendered into in place and used in turn: publishing copies a
+        # message, so a frame needs no new array, no tobytes() and no array.array conversion;
+        # the one not just published gets the next frame's scene and noise (prepare_next)
+        # while the loop waits for the command, and the pose is drawn once it is known
+        h, w = int(camera.height), int(camera.width)
+        self._slots: list[tuple[Any, np.ndarray]] = []
+        for _ in range(2):
+            msg = Image()
+            msg.header.frame_id = "camera"
+            msg.height, msg.width, msg.step = h, w, w
+            msg.encoding = "mono8"
+            msg.is_bigendian = 0
+            msg.data = array.array("B", bytes(h * w))
+            self._slots.append((msg, np.frombuffer(msg.data, dtype=np.uint8).reshape(h, w)))
+        self._slot = 0
+        self._next: Any = None  # the prepared frame of slot self._slot, or None
         self._pub_info = node.create_publisher(CameraInfo, "camera/camera_info", sensor_qos())
 
     def publishers(self) -> list[Any]:
@@ -166,13 +171,23 @@ class CameraSeam:
             self._pub_image.publish(self._last[1])
             self._pub_info.publish(self._info)
             return
-        msg = self._image_msg
-        self._renderer.render(state[:3], out=self._image_px)  # into the message's buffer
+        if self._next is None:
+            self.prepare_next()
+        msg, _ = self._slots[self._slot]
+        self._renderer.draw(state[:3], self._next)
+        self._next = None
         msg.header.stamp = stamp
         self._info.header.stamp = stamp
         self._pub_image.publish(msg)
         self._pub_info.publish(self._info)
         self._last = (key, msg)
+        self._slot = 1 - self._slot
+
+    def prepare_next(self) -> None:
+        """Prepare the next frame's scene and noise (:meth:`TopDownRenderer.prepare`) in the
+        slot that was not published last, if not done yet; ``publish`` finishes it."""
+        if self._renderer is not None and self._next is None:
+            self._next = self._renderer.prepare(self._slots[self._slot][1])
 
 
 class SimNode(Node):
@@ -287,6 +302,9 @@ class SimNode(Node):
             clk = ClockMsg()
             clk.clock = stamp
             self._pub_clock.publish(clk)
+        if self._camera_on:
+            # the next frame's pose-free part now, while the loop computes the command
+            self._camera.prepare_next()
 
     def _status(self) -> Any:
         rs = self.run_settings
