@@ -190,3 +190,78 @@ def test_bad_params_file_exits_nonzero_naming_the_key(ros_domain, tmp_path, text
     res = subprocess.run(argv, env=ros_domain, capture_output=True, text=True, timeout=30)
     assert res.returncode != 0
     assert key in res.stderr
+
+
+@pytest.mark.parametrize("model", ["kinematic", "dynamic"])
+def test_lockstep_odometry_equals_the_filter_fed_in_contract_order(ros_domain, node_procs,
+                                                                   model):
+    """In lockstep (use_sim_time) the node fuses an IMU reading as soon as it may, before its
+    image. Reference: the filter core fed in the contract's order (applied wrench of the
+    previous stamp, IMU reading, camera fix of the image), which every odometry must match to
+    rounding. With the dynamic model some IMU readings are sent *before* the wrench that
+    holds from the previous stamp: the node must wait for that input before fusing them."""
+    from geometry_msgs.msg import WrenchStamped
+
+    from bsr_localization.detection import fix_from_image
+    from bsr_localization.kalman import LocalizationSettings, PoseEKF
+    from bsr_localization.localization_node import imu_reading
+    from bsr_ros.qos import command_qos
+
+    node_procs.start_node("localization", "bsr_localization.localization_node",
+                          params={"use_sim_time": True, "localization.process_model": model})
+    node_procs.wait_ready("localization", timeout=30)
+    cam = CameraModel()
+    renderer = TopDownRenderer(cam, settings=RenderSettings(noise_std=0.0), seed=0)
+    ref = PoseEKF(LocalizationSettings(process_model=model))
+    t0_ns = _stamp(0).sec * 10**9 + _stamp(0).nanosec
+    n, late = 24, {5, 11, 17}
+
+    def t_of(k: int) -> float:
+        s = _stamp(k)
+        return (s.sec * 10**9 + s.nanosec - t0_ns) * 1e-9
+
+    def tau(k: int) -> tuple[float, float]:
+        return (0.6 * math.sin(k / 4.0), 0.02 * math.cos(k / 3.0))
+
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        odoms = client.subscribe("odom", Odometry)
+        pub_img = client.publisher("camera/image_raw", Image, qos=sensor_qos(2))
+        pub_imu = client.publisher("imu/data", Imu, qos=sensor_qos())
+        pub_w = client.publisher("thrusters/wrench_applied", WrenchStamped, qos=command_qos())
+        for pub in (pub_img, pub_imu) + ((pub_w,) if model == "dynamic" else ()):
+            client.wait_for_subscribers(pub)
+        client.wait_for_publishers("odom")
+        expected = []
+        for k in range(n):
+            gray = renderer.render(_pose(k), noise=False)
+            imu = _imu(k)
+            w = WrenchStamped()
+            w.header.stamp = _stamp(k - 1)
+            w.wrench.force.x, w.wrench.torque.z = tau(k - 1)
+            if k > 0 and model == "dynamic" and k in late:
+                pub_imu.publish(imu)
+                client.spin_for(1.0)  # taken (and held back) before the wrench comes
+                pub_w.publish(w)
+                client.spin_for(1.0)
+            else:
+                if k > 0 and model == "dynamic":
+                    pub_w.publish(w)
+                pub_imu.publish(imu)
+            pub_img.publish(_image(k, gray))
+            client.wait_for(lambda m=k + 1: len(odoms) >= m, timeout=10,
+                            what=f"odom for frame {k}")
+            # the reference, in the contract's order
+            if k > 0 and model == "dynamic":
+                ref.set_input(t_of(k - 1), tau(k - 1))
+            yaw, rate = imu_reading(imu)
+            ref.update_imu(t_of(k), yaw=yaw, yaw_rate=rate)
+            est = ref.update_camera(t_of(k), fix_from_image(gray, cam))
+            expected.append(est.state)
+
+    got = np.array([[m.pose.pose.position.x, m.pose.pose.position.y,
+                     _yaw(m.pose.pose.orientation), m.twist.twist.linear.x,
+                     m.twist.twist.angular.z] for m in odoms])
+    want = np.array(expected)
+    want[:, 2] = [_wrap(a) for a in want[:, 2]]
+    print(f"{model}: max |odom - reference| {np.max(np.abs(got - want)):.2e}")
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)

@@ -216,6 +216,7 @@ class LocalizationNode(Node):
         self._imu: list[tuple[int, float | None, float | None]] = []
         self._imu_latest_ns: int | None = None
         self._imu_fused_ns: int | None = None  # stamp of the last fused IMU reading
+        self._input_ns: int | None = None  # stamp of the last applied wrench (dynamic model)
         self._imu_wall = -math.inf  # time.monotonic() of the last IMU reading
         self._last_image_ns: int | None = None
         self._last_odom: Odometry | None = None
@@ -288,19 +289,70 @@ class LocalizationNode(Node):
             del self._imu[: len(self._imu) - _IMU_BUFFER]
         self._imu_wall = time.monotonic()
         self._imu_latest_ns = ns if self._imu_latest_ns is None else max(self._imu_latest_ns, ns)
-        if self._pending is not None and ns >= stamp_to_ns(self._pending[0].header.stamp):
+        if self._pending is not None and self._ready_for(self._pending[0]):
             self._process_pending()
+        else:
+            self._fuse_ahead()
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
         tau = (float(msg.wrench.force.x), float(msg.wrench.torque.z))
         if all(math.isfinite(v) for v in tau):
-            self.ekf.set_input(self._t(stamp_to_ns(msg.header.stamp)), tau)
+            ns = stamp_to_ns(msg.header.stamp)
+            self.ekf.set_input(self._t(ns), tau)
+            self._input_ns = ns if self._input_ns is None else max(self._input_ns, ns)
+            if self._pending is not None and self._ready_for(self._pending[0]):
+                self._process_pending()
+            else:
+                self._fuse_ahead()
+
+    def _input_missing(self, ns: int) -> bool:
+        """Lockstep, dynamic model: the applied wrench that holds over the last interval up
+        to the image stamp ``ns`` has not come yet (once any wrench has come: before that the
+        filter runs with zero input, as without a driver)."""
+        if self.filter_settings.process_model != "dynamic" or self._input_ns is None:
+            return False
+        # the start of the last interval the filter still has to cross to reach ns
+        starts = [r[0] for r in self._imu if r[0] < ns]
+        starts += [v for v in (self._last_image_ns, self._imu_fused_ns)
+                   if v is not None and v < ns]
+        return bool(starts) and self._input_ns < max(starts)
+
+    def _ready_for(self, img: Image) -> bool:
+        """The held image can be processed: its IMU reading (and in lockstep with the dynamic
+        model its interval's applied wrench) came."""
+        ns = stamp_to_ns(img.header.stamp)
+        if self._imu_latest_ns is None or self._imu_latest_ns < ns:
+            return False
+        return not (self._lockstep and self._input_missing(ns))
+
+    def _fuse_ahead(self) -> None:
+        """Lockstep: fuse buffered IMU readings now, before their image arrives.
+
+        In lockstep the image of a stamp comes after its IMU reading and after every earlier
+        image was processed, so fusing a reading at once is the same sequence of filter
+        operations as fusing it when its image arrives (readings in stamp order, then the
+        camera at the same stamp): the same numbers, but done while the simulator renders,
+        off the loop's critical path. With the dynamic process model a reading waits for
+        the applied wrench that holds from the filter's time on, as the camera path would
+        have had it (it comes right after the command the simulator steps on).
+        """
+        if not self._lockstep or self._pending is not None or not self._imu \
+                or self._last_image_ns is None:
+            return
+        dynamic = self.filter_settings.process_model == "dynamic"
+        for r in sorted(self._imu, key=lambda r: r[0]):
+            now_ns = max(self._last_image_ns, self._imu_fused_ns or self._last_image_ns)
+            if dynamic and (self._input_ns is None or self._input_ns < now_ns):
+                return
+            self._fuse_imu_until(r[0])
 
     def _on_image(self, msg: Image) -> None:
         ns = stamp_to_ns(msg.header.stamp)
         if self._pending is not None:  # a newer frame: do not hold the older one any longer
             self._process_pending()
         imu_missing = self._imu_latest_ns is None or self._imu_latest_ns < ns
+        if self._lockstep and self._input_missing(ns):
+            imu_missing = True  # held as for a missing reading (same wait, same bound)
         if self._wait_timer is not None and imu_missing and (
                 self._lockstep or (self._imu_latest_ns is not None
                                    and time.monotonic() - self._imu_wall < _IMU_ALIVE_S)):
