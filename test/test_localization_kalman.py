@@ -249,3 +249,34 @@ def test_bad_input_is_refused() -> None:
         ekf.set_input(0.0, [1.0])
     with pytest.raises(ValueError, match="time"):
         ekf.predict(float("inf"))
+
+
+@pytest.mark.parametrize("model", ["kinematic", "dynamic"])
+def test_prefetched_time_updates_give_the_same_estimates(model: str) -> None:
+    """A filter that prefetches each time update (at the IMU stamp, before the reading is
+    fused, and sometimes for a stamp that then does not come, or before its input changes)
+    gives bit for bit the estimates of one that does not."""
+    n = 120
+    xs, fixes, yaw, rate = _simulate(n, seed=5)
+    plain = PoseEKF(LocalizationSettings(process_model=model))
+    ahead = PoseEKF(LocalizationSettings(process_model=model))
+    for ekf in (plain, ahead):
+        ekf.reset(0.0, xs[0], np.diag([0.01, 0.01, 0.01, 0.01, 0.01]))
+    for k in range(1, n + 1):
+        t = k * T
+        if k % 7 == 3:
+            ahead.prefetch(t + 0.013)  # a stamp that does not come: wasted, never used
+        if k % 5 == 0:
+            ahead.prefetch(t)  # before the input of this interval arrives: must not be used
+        for ekf in (plain, ahead):
+            ekf.set_input((k - 1) * T, _tau((k - 1) * T))
+        ahead.prefetch(t)
+        assert ahead.predict(t).state.tobytes() == plain.predict(t).state.tobytes()
+        a, b = ahead.update_imu(t, yaw[k], rate[k]), plain.update_imu(t, yaw[k], rate[k])
+        assert a.state.tobytes() == b.state.tobytes()
+        assert a.covariance.tobytes() == b.covariance.tobytes()
+        if k % 11 == 0:
+            continue  # a missed detection
+        a, b = ahead.update_camera(t, _fix(*fixes[k])), plain.update_camera(t, _fix(*fixes[k]))
+        assert a.state.tobytes() == b.state.tobytes()
+        assert a.covariance.tobytes() == b.covariance.tobytes()

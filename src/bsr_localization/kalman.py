@@ -267,6 +267,7 @@ class PoseEKF:
         self._P = np.eye(5)
         self._t = -math.inf
         self._tau = np.zeros(2)
+        self._ahead: tuple[tuple, tuple[NDArray, NDArray]] | None = None  # see prefetch()
         self._imu_yaw: float | None = None
         self._imu_rate: float | None = None
         self._reject_run = 0
@@ -307,6 +308,32 @@ class PoseEKF:
         return Estimate(self._t, self._x.copy(), self._P.copy(), "initialized")
 
     # ------------------------------------------------------------------ propagation
+    def _key(self, t: float) -> tuple:
+        return (t, self._t, self._x.tobytes(), self._P.tobytes(), self._tau.tobytes())
+
+    def prefetch(self, t: float) -> None:
+        """Compute the time update from :attr:`time` to ``t`` [s] now, for later.
+
+        The next update or prediction at ``t`` from the same filter state, time and input
+        uses it instead of recomputing it (the same numbers), so the propagation (RK4 and the
+        covariance integral, the bulk of an update) can be done when a measurement's stamp is
+        known before the measurement is fused, e.g. an IMU reading held for its image.
+        Anything that changes the filter in between makes the next update compute afresh.
+        """
+        t = self._time(t)
+        if not self._ready or t <= self._t:
+            return
+        key = self._key(t)
+        if self._ahead is None or self._ahead[0] != key:
+            self._ahead = (key, self._propagate(self._x, self._P, t - self._t))
+
+    def _step_to(self, t: float) -> tuple[NDArray, NDArray]:
+        """``(x, P)`` propagated from :attr:`time` to ``t`` (a prefetched one if it fits)."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == self._key(t):
+            return ahead[1]
+        return self._propagate(self._x, self._P, t - self._t)
+
     def _propagate(self, x: NDArray, P: NDArray, dt: float) -> tuple[NDArray, NDArray]:
         if dt <= 0.0:
             return x, P
@@ -351,7 +378,9 @@ class PoseEKF:
             return None
         if t <= self._t:
             return self.estimate()
-        x, P = self._propagate(self._x, self._P, t - self._t)
+        ahead = self._ahead
+        x, P = self._step_to(t)
+        self._ahead = ahead  # a forecast does not move the filter: keep it for the update
         return Estimate(t, x, P, "predicted")
 
     def set_input(self, t: float, tau: ArrayLike) -> Estimate | None:
@@ -366,7 +395,7 @@ class PoseEKF:
         if tau_arr.shape != (2,) or not np.all(np.isfinite(tau_arr)):
             raise ValueError(f"tau must be two finite numbers [Fu, Fr], got {tau!r}")
         if self._ready and t > self._t and self.settings.process_model == "dynamic":
-            self._x, self._P = self._propagate(self._x, self._P, t - self._t)
+            self._x, self._P = self._step_to(t)
             self._t = t
         self._tau = tau_arr
         return self.estimate()
@@ -374,7 +403,7 @@ class PoseEKF:
     # ------------------------------------------------------------------ updates
     def _advance(self, t: float) -> None:
         if t > self._t:
-            self._x, self._P = self._propagate(self._x, self._P, t - self._t)
+            self._x, self._P = self._step_to(t)
             self._t = t
 
     def _update(self, z: NDArray, rows: list[int], R: NDArray, angle: list[bool]

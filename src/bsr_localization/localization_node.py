@@ -293,6 +293,13 @@ class LocalizationNode(Node):
             self._process_pending()
         else:
             self._fuse_ahead()
+            self._prefetch()
+
+    def _prefetch(self) -> None:
+        """Time-update the filter to the next held IMU reading now, while its image is still
+        on the way (PoseEKF.prefetch: the fusion then reuses it, the same numbers)."""
+        if self._imu and self._t0_ns is not None:
+            self.ekf.prefetch(self._t(min(r[0] for r in self._imu)))
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
         tau = (float(msg.wrench.force.x), float(msg.wrench.torque.z))
@@ -304,6 +311,7 @@ class LocalizationNode(Node):
                 self._process_pending()
             else:
                 self._fuse_ahead()
+                self._prefetch()
 
     def _input_missing(self, ns: int) -> bool:
         """Lockstep, dynamic model: the applied wrench that holds over the last interval up
