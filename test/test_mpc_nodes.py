@@ -92,6 +92,52 @@ def test_sampled_trajectory_interpolates_the_analytic_one() -> None:
     assert end[3] == 0.0 and end[4] == 0.0 and np.all(tau_end == 0.0)
 
 
+def test_reference_read_off_the_bytes_equals_rclpy_deserialization() -> None:
+    """reference_from_cdr (the controller's fast path) against rclpy's deserialization
+    followed by reference_from_msg, on the pool square, on points with extra and missing
+    entries, and on truncated bytes."""
+    from builtin_interfaces.msg import Duration
+    from geometry_msgs.msg import Transform, Twist
+    from rclpy.serialization import deserialize_message, serialize_message
+    from trajectory_msgs.msg import MultiDOFJointTrajectoryPoint
+
+    from bsr_mpc.trajectory_node import reference_from_cdr, reference_from_msg, reference_to_msg
+
+    model = ModelParams()
+    msg, _ = reference_to_msg(make_trajectory("pool_square", speed=0.1), model,
+                              1_700_000_000_123_456_789)
+    odd = MultiDOFJointTrajectory()
+    odd.header.stamp.sec, odd.header.stamp.nanosec = 12, 34
+    odd.header.frame_id = "a frame name of odd length"
+    odd.joint_names = ["base_link", "x", "another"]
+    for k in range(5):
+        tr = Transform()
+        tr.translation.x, tr.translation.y = 0.1 * k, -0.2 * k
+        tr.rotation.z, tr.rotation.w = math.sin(0.1 * k), math.cos(0.1 * k)
+        v = Twist()
+        v.linear.x, v.angular.z = 0.05 * k, -0.01 * k
+        a = Twist()
+        a.linear.x, a.angular.z = 0.3, -0.4
+        odd.points.append(MultiDOFJointTrajectoryPoint(
+            transforms=[tr, Transform()] if k == 2 else [tr], velocities=[v],
+            accelerations=[] if k % 2 else [a],
+            time_from_start=Duration(sec=k, nanosec=250_000_000 * (k % 3))))
+    for m in (msg, odd):
+        raw = serialize_message(m)
+        s0, ref0 = reference_from_msg(deserialize_message(raw, MultiDOFJointTrajectory))
+        s1, ref1 = reference_from_cdr(raw)
+        assert s1 == s0
+        for name in ("times", "states", "accelerations"):
+            np.testing.assert_array_equal(getattr(ref1, name), getattr(ref0, name))
+        with pytest.raises(ValueError):
+            reference_from_cdr(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="lacks"):
+        odd.points[3].velocities = []
+        reference_from_cdr(serialize_message(odd))
+    with pytest.raises(ValueError):
+        reference_from_cdr(b"\x01\x02")
+
+
 def test_trajectory_publisher_latches_the_analytic_reference(node_procs, ros_domain) -> None:
     speed, delay = 0.25, 2.0
     model = ModelParams()

@@ -2,7 +2,7 @@
 
 Subscribes
     ``reference/trajectory`` (``trajectory_msgs/MultiDOFJointTrajectory``, latched QoS): the
-    whole timed reference, rebuilt with :func:`bsr_mpc.trajectory_node.reference_from_msg`
+    whole timed reference, rebuilt with :func:`bsr_mpc.trajectory_node.reference_from_cdr`
     (piecewise-linear through the samples, heading unwrapped). A new message replaces the
     reference and resets the controller.
     ``odom`` (``nav_msgs/Odometry``): pose in ``pool``, twist (u, r) in ``base_link``.
@@ -73,7 +73,7 @@ from bsr_model.params import MODEL_PARAMS, ModelParams
 from bsr_mpc.backstepping import BACKSTEPPING_PARAMS, BacksteppingSettings
 from bsr_mpc.mpc import MPC_PARAMS, MpcSettings
 from bsr_mpc.trajectories import Trajectory
-from bsr_mpc.trajectory_node import reference_from_msg
+from bsr_mpc.trajectory_node import reference_from_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -178,8 +178,10 @@ class ControllerNode(Node):
         self._pub_pred = self.create_publisher(Path, "controller/predicted_path", sensor_qos(1))
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos(200))
+        # serialized: reference_from_cdr reads it in a few ms where rclpy's deserialization
+        # took tens (a loop stall when the reference arrives mid-run)
         self.create_subscription(MultiDOFJointTrajectory, "reference/trajectory",
-                                 self._on_reference, latched_qos())
+                                 self._on_reference, latched_qos(), raw=True)
         self.create_subscription(Odometry, "odom", self._on_odom, sensor_qos())
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -191,9 +193,9 @@ class ControllerNode(Node):
             f"odometry after {s.stale_odom_s} s")
 
     # ------------------------------------------------------------------ inputs
-    def _on_reference(self, msg: Any) -> None:
+    def _on_reference(self, raw: bytes) -> None:
         try:
-            start_ns, ref = reference_from_msg(msg)
+            start_ns, ref = reference_from_cdr(raw)
         except ValueError as exc:
             self.counts["bad_reference"] += 1
             self._last_fault = f"rejected reference: {exc}"

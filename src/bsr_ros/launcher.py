@@ -112,7 +112,7 @@ class _Monitor:
         n = self.node
         n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep, raw=True)
         n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
-                              latched_qos())
+                              latched_qos(), raw=True)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep, raw=True)
         if command_timing:  # only the real-time latency needs it: one wake-up less per step
             n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep, raw=True)
@@ -265,6 +265,11 @@ class _Monitor:
                     return summary, int(missed)
 
                 out["latency_ms"], out["missed_cycles"] = stats(loop)
+                # when they were, in seconds after the first command (to tell startup from
+                # steady-state trouble)
+                out["missed_at_s"] = [round((k - first) * 1e-9, 3) for k in loop
+                                      if k not in self.cmd_rx_ns
+                                      or self.cmd_rx_ns[k] - k > period_s * 1e9]
                 out["cycles"] = len(loop)
                 out["startup_cycles"] = len(ks) - 1 - len(loop)
                 lat_s, missed_s = stats(steady)
@@ -283,9 +288,15 @@ class _Monitor:
         return {"count": len(ks), "rms_m": float(np.sqrt(np.mean(err**2))),
                 "max_m": float(err.max()), "rate": len(ks) / max(n_img, 1)}
 
-    def _on_ref(self, msg: Any) -> None:
+    def _on_ref(self, raw: bytes) -> None:
+        k = _stamp_of_cdr(raw)  # only the start time: deserializing it all took ~50 ms
+        if k is None:
+            from rclpy.serialization import deserialize_message
+            from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+            k = self._ns(deserialize_message(raw, MultiDOFJointTrajectory).header.stamp)
         with self.lock:
-            self.ref_start_ns = self._ns(msg.header.stamp)
+            self.ref_start_ns = k
 
     def reached(self, t_rel_s: float) -> bool:
         """True once a ground-truth sample at ``t_rel_s`` after the reference start came."""
