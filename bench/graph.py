@@ -4,9 +4,11 @@
    --lockstep-runs identical runs (their speed varies by about 15 % from run to run here).
 2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
    share it) to the receipt of the thruster command carrying that stamp, median / p99 / max,
-   and missed cycles (a command that never came, or came after the next measurement), counted
-   from the first command on, over a run of --duration seconds; once for the whole loop and
-   once in steady state (from 2 s after the first command, when DDS discovery has settled).
+   and missed cycles (a command that never came, or came after the next measurement) over the
+   run: the --duration seconds of the reference, which the trajectory publisher starts 1 s
+   after the controller's first answer; once for the whole run and once in steady state (from
+   2 s after its start). The cycles between the first command and the reference's start
+   (the graph connecting, the robot held at rest) are reported apart, with their misses.
 
 Each run goes through ``bsr-launch sim --json`` on a leased ROS domain of this machine.
 Usage: python bench/graph.py [--duration 60]
@@ -57,7 +59,7 @@ def main() -> None:
           f"{' in every run' if same else ' (runs differ!)'}")
     t = rt["timing"]
     st = t.get("steady") or {}
-    for label, part in (("whole loop", t), (f"steady, from {st.get('after_s', 0):.0f} s", st)):
+    for label, part in (("whole run", t), (f"steady, from {st.get('after_s', 0):.0f} s", st)):
         lat = part.get("latency_ms") or {}
         print(f"{'real time, ' + label + ':':<34}")
         print(f"{'  latency median [ms]':<34}{lat.get('median', float('nan')):>12.2f}"
@@ -66,9 +68,12 @@ def main() -> None:
         print(f"{'  latency max [ms]':<34}{lat.get('max', float('nan')):>12.2f}")
         print(f"{'  missed cycles':<34}{part.get('missed_cycles', -1):>12d}  of "
               f"{part.get('cycles', 0)}")
-    print(f"{'':<34}{'':>12}  cycles from the first command on ({t.get('startup_cycles', 0)} "
-          f"before it, graph starting); {rt['duration_s']:.0f} s at 20 Hz, MSE "
+    print(f"{'':<34}{'':>12}  cycles of the reference's run ({t.get('startup_cycles', 0)} "
+          f"before it while the graph starts, {t.get('startup_missed', 0)} of those after the "
+          f"first command missed); {rt['duration_s']:.0f} s at 20 Hz, MSE "
           f"{[round(v, 4) for v in rt['mse']]}")
+    if t.get("missed_at_s"):
+        print(f"{'':<34}{'':>12}  missed at {t['missed_at_s']} s after the start")
     print(f"{'real time: sim s per wall s':<34}{t['sim_per_wall']:>12.3f}")
 
 

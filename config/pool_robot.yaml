@@ -173,8 +173,10 @@
       speed: 0.2
       # waypoint CSV (header t,x,y; s, m in pool) for trajectory 'waypoints'; '' = none (default '')
       waypoints: ''
-      # start time = node clock at startup + this delay [s] (default 1.0; range [0.0, 3600.0])
+      # start time = the start_on moment + this delay [s] (default 1.0; range [0.0, 3600.0])
       start_delay_s: 1.0
+      # start_on moment: startup (node clock at startup; published at once) or controller_ready (stamp of the first odometry the controller answers, from its /diagnostics; published then) (default startup; one of startup, controller_ready)
+      start_on: startup
       # surge-speed cap the reference must respect [m/s] (keep equal to the controller's mpc.u_cap) (default 0.85; range [0.01, 5.0])
       u_cap: 0.85
       # pool trajectories must keep this distance from the pool walls [m] (default 0.0; range [0.0, 1.0])

@@ -177,6 +177,44 @@ def test_trajectory_publisher_latches_the_analytic_reference(node_procs, ros_dom
     np.testing.assert_array_equal(pst - start, np.round(ts * NS).astype(np.int64))
 
 
+def test_trajectory_publisher_starts_on_the_controllers_first_answer(node_procs,
+                                                                     ros_domain) -> None:
+    """start_on = controller_ready: nothing is published until a controller's per-step
+    diagnostics say it answered an odometry (other nodes' statuses do not count); then the
+    reference starts start_delay_s after that odometry's stamp."""
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+    delay = 1.5
+    node_procs.start_node("trajectory_publisher", TRAJ_MOD, params={
+        "trajectory.name": "pool_line", "trajectory.speed": 0.1,
+        "trajectory.start_delay_s": delay, "trajectory.start_on": "controller_ready"})
+    node_procs.wait_ready("trajectory_publisher", timeout=20)
+    answered_ns = 1_234 * NS + 500_000_000
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        trajs = client.subscribe("reference/trajectory", MultiDOFJointTrajectory, latched_qos())
+        pub = client.publisher("/diagnostics", DiagnosticArray, qos=diagnostics_qos())
+        client.wait_for_subscribers(pub)
+
+        def status(name: str, **values: str) -> DiagnosticArray:
+            arr = DiagnosticArray()
+            arr.status = [DiagnosticStatus(name=name, message="x", values=[
+                KeyValue(key=k, value=v) for k, v in values.items()])]
+            return arr
+
+        # the controller's periodic summary (no stamp_ns) and another node's status: no start
+        pub.publish(status("/bsr/controller", controller="improved"))
+        pub.publish(status("/bsr/localization", stamp_ns="5"))
+        client.spin_for(1.0)
+        assert not trajs, "published before the controller answered"
+        pub.publish(status("/bsr/controller", stamp_ns=str(answered_ns), controller="improved"))
+        client.wait_for(lambda: trajs, timeout=10, what="the reference")
+        # a later answer does not move the start
+        pub.publish(status("/bsr/controller", stamp_ns=str(answered_ns + NS)))
+        client.spin_for(0.5)
+    assert len(trajs) == 1
+    assert stamp_to_ns(trajs[0].header.stamp) == answered_ns + round(delay * NS)
+
+
 def test_trajectory_publisher_refuses_an_infeasible_reference(node_procs) -> None:
     # Case I at 0.71 m/s needs 5.8 N of surge force with the always-damping drag (limit 3 N)
     proc = node_procs.start_node("trajectory_publisher", TRAJ_MOD, params={

@@ -9,7 +9,9 @@ a controller started later still receives it) and keeps serving it until shut do
 Publishes
     ``reference/trajectory`` (``trajectory_msgs/MultiDOFJointTrajectory``):
     ``header.stamp`` = start time = the node clock at startup + ``trajectory.start_delay_s``
-    (sim time under ``use_sim_time``), ``header.frame_id = "pool"``, ``joint_names =
+    (sim time under ``use_sim_time``), or with ``trajectory.start_on = controller_ready`` the
+    stamp of the first odometry the controller answers (published only then) + the delay;
+    ``header.frame_id = "pool"``, ``joint_names =
     ["base_link"]``. One point per sample time ``t_k = k T`` (``T = model.sample_time``) from
     0 to the trajectory's duration (the last point exactly at the duration):
 
@@ -53,10 +55,17 @@ from bsr_mpc.trajectories import (
     TrajectoryError,
     make_trajectory,
 )
-from bsr_ros.convert import make_path, ns_to_stamp, quaternion_to_yaw, stamp_to_ns, to_stamp
+from bsr_ros.convert import (
+    controller_step,
+    make_path,
+    ns_to_stamp,
+    quaternion_to_yaw,
+    stamp_to_ns,
+    to_stamp,
+)
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
-from bsr_ros.qos import latched_qos
+from bsr_ros.qos import diagnostics_qos, latched_qos
 
 __all__ = [
     "NODE_NAME",
@@ -83,8 +92,12 @@ TRAJECTORY_NODE_PARAMS: tuple[Param, ...] = (
           "cases ignore it)", lo=1e-3, hi=1.0),
     Param("trajectory.waypoints", "", "waypoint CSV (header t,x,y; s, m in pool) for "
           "trajectory 'waypoints'; '' = none", kind="str"),
-    Param("trajectory.start_delay_s", 1.0, "start time = node clock at startup + this delay [s]",
+    Param("trajectory.start_delay_s", 1.0, "start time = the start_on moment + this delay [s]",
           lo=0.0, hi=3600.0),
+    Param("trajectory.start_on", "startup", "start_on moment: startup (node clock at startup; "
+          "published at once) or controller_ready (stamp of the first odometry the controller "
+          "answers, from its /diagnostics; published then)", kind="str",
+          choices=("startup", "controller_ready")),
     Param("trajectory.u_cap", _U_CAP_DEFAULT, "surge-speed cap the reference must respect "
           "[m/s] (keep equal to the controller's mpc.u_cap)", lo=0.01, hi=5.0),
     Param("trajectory.wall_margin", 0.0, "pool trajectories must keep this distance from the "
@@ -105,7 +118,11 @@ class TrajectoryNodeSettings:
     waypoints : str
         Waypoint CSV path ('' = none).
     start_delay_s : float
-        Delay of the start time after startup [s] (node clock).
+        Delay of the start time after the ``start_on`` moment [s].
+    start_on : {"startup", "controller_ready"}
+        ``startup``: the node clock at startup. ``controller_ready``: the stamp of the first
+        odometry the controller answers (its per-step diagnostics), so that a publisher
+        started before the rest of the graph starts the reference once the loop runs.
     u_cap : float
         Surge-speed cap for the feasibility check [m/s].
     wall_margin : float
@@ -116,6 +133,7 @@ class TrajectoryNodeSettings:
     speed: float = 0.2
     waypoints: str = ""
     start_delay_s: float = 1.0
+    start_on: str = "startup"
     u_cap: float = _U_CAP_DEFAULT
     wall_margin: float = 0.0
 
@@ -386,12 +404,37 @@ class TrajectoryNode(Node):
         if not feas.ok:
             raise ConfigError(f"trajectory '{s.name}' is infeasible with drag "
                               f"'{self.model.drag}': {feas.reason}")
-        start = self.get_clock().now().nanoseconds + round(s.start_delay_s * _NS)
-        self.start_ns = start
-        traj_msg, path_msg = reference_to_msg(self.trajectory, self.model, start)
         self._pub_traj = self.create_publisher(MultiDOFJointTrajectory, "reference/trajectory",
                                                latched_qos())
         self._pub_path = self.create_publisher(Path, "reference/path", latched_qos())
+        self.start_ns: int | None = None
+        self._diag_sub: Any = None
+        if s.start_on == "controller_ready":
+            from diagnostic_msgs.msg import DiagnosticArray
+
+            self._diag_sub = self.create_subscription(DiagnosticArray, "/diagnostics",
+                                                      self._on_diagnostics, diagnostics_qos())
+            self.get_logger().info(f"'{s.name}' waits for the controller's first answer")
+        else:
+            self._publish(self.get_clock().now().nanoseconds)
+
+    def _on_diagnostics(self, msg: Any) -> None:
+        if self.start_ns is not None:
+            return
+        for st in msg.status:
+            step = controller_step(st)
+            if step is not None:  # the controller answered an odometry stamped step.stamp_ns
+                self.destroy_subscription(self._diag_sub)
+                self._diag_sub = None
+                self._publish(step.stamp_ns)
+                return
+
+    def _publish(self, moment_ns: int) -> None:
+        """Publish the reference starting ``start_delay_s`` after ``moment_ns``."""
+        s = self.settings
+        start = moment_ns + round(s.start_delay_s * _NS)
+        self.start_ns = start
+        traj_msg, path_msg = reference_to_msg(self.trajectory, self.model, start)
         self._pub_traj.publish(traj_msg)
         self._pub_path.publish(path_msg)
         self.get_logger().info(

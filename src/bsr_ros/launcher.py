@@ -237,11 +237,12 @@ class _Monitor:
         command carrying that stamp [ms], and the cycles whose command never came or came
         after the next measurement (missed).
 
-        Cycles count from the first command on (before it the graph is still starting:
-        ``startup_cycles``). ``latency_ms`` / ``missed_cycles`` cover all of them;
-        ``steady`` the same from ``settle_s`` after the first command on, once DDS discovery
-        among the processes has settled (its bursts stall every process for up to a few
-        hundred milliseconds in the first second or two).
+        Cycles count from the reference's start on, the run proper (from the first command
+        if no reference came). Before it the graph is starting and the robot is held at rest
+        (``startup_cycles``, with ``startup_missed`` of them missed: the first command comes
+        while DDS discovery among the processes is still settling, which stalls the first few
+        cycles). ``latency_ms`` / ``missed_cycles`` / ``missed_at_s`` (seconds after the
+        start) cover the run; ``steady`` the same from ``settle_s`` after its start.
         """
         with self.lock:
             ks = sorted(self.gt_wall)
@@ -251,7 +252,11 @@ class _Monitor:
                 out["sim_per_wall"] = (ks[-1] - ks[0]) * 1e-9 / wall if wall > 0 else None
             if realtime and ks:
                 first = min(self.cmd_rx_ns) if self.cmd_rx_ns else ks[-1]
+                if self.ref_start_ns is not None:
+                    first = max(first, self.ref_start_ns)
                 loop = [k for k in ks[:-1] if k >= first]
+                before = [k for k in ks[:-1] if k < first and self.cmd_rx_ns
+                          and k >= min(self.cmd_rx_ns)]
                 steady = [k for k in loop if k >= first + settle_s * 1e9]
 
                 def stats(cycles: list[int]) -> tuple[dict[str, float] | None, int]:
@@ -265,13 +270,13 @@ class _Monitor:
                     return summary, int(missed)
 
                 out["latency_ms"], out["missed_cycles"] = stats(loop)
-                # when they were, in seconds after the first command (to tell startup from
-                # steady-state trouble)
+                # when they were, in seconds after the start
                 out["missed_at_s"] = [round((k - first) * 1e-9, 3) for k in loop
                                       if k not in self.cmd_rx_ns
                                       or self.cmd_rx_ns[k] - k > period_s * 1e9]
                 out["cycles"] = len(loop)
                 out["startup_cycles"] = len(ks) - 1 - len(loop)
+                out["startup_missed"] = stats(before)[1]  # from the first command on
                 lat_s, missed_s = stats(steady)
                 out["steady"] = {"after_s": settle_s, "latency_ms": lat_s,
                                  "missed_cycles": missed_s, "cycles": len(steady)}
@@ -405,7 +410,11 @@ def launch_sim(args: argparse.Namespace) -> int:
                       "sim.duration_s": float(delay + duration) if lockstep else 0.0,
                       "sim.initial_state": [float(v) for v in ref.x0]},
         "trajectory_publisher": {"trajectory.name": ref.name,
-                                 "trajectory.speed": float(args.speed or 0.2)},
+                                 "trajectory.speed": float(args.speed or 0.2),
+                                 # real time: started first, it starts the reference once
+                                 # the controller answers (lockstep: at sim time 0 + delay)
+                                 "trajectory.start_on": ("startup" if lockstep
+                                                         else "controller_ready")},
         "controller": {"controller.type": args.controller, "mpc.pool_walls": bool(ref.in_pool)},
         "localization": {},
         "thruster_driver": {},
@@ -436,25 +445,34 @@ def launch_sim(args: argparse.Namespace) -> int:
         # Lockstep: the simulator starts last, once the monitor is matched with the other
         # nodes, and it steps only once the monitor is matched with it too
         # (sim.start_observers); the reference is timed on its /clock from t = 0.
-        # Real time: the trajectory publisher starts last, so that the reference (timed on the
-        # wall clock from the publisher's start) begins once the robot is being simulated.
+        # Real time: the trajectory publisher starts first and publishes the reference once the
+        # controller answers the simulated robot's odometry (trajectory.start_on =
+        # controller_ready), the reference timed on the wall clock from that odometry.
         if args.record:  # the recorder first: it must miss nothing
             from .recorder import RECORDER_MODULE
 
             group.start_node("recorder", RECORDER_MODULE, params_files=[cfg, overrides])
             group.wait_ready("recorder", timeout=60.0)
         order = list(SIM_NODES) if lockstep else [n for n in SIM_NODES
-                                                  if n[0] != "trajectory_publisher"] + [
-            n for n in SIM_NODES if n[0] == "trajectory_publisher"]
+                                                  if n[0] == "trajectory_publisher"] + [
+            n for n in SIM_NODES if n[0] != "trajectory_publisher"]
+        if not lockstep:
+            # the trajectory publisher first (start_on = controller_ready): no process starts,
+            # and no DDS participant joins, while the loop runs (each did stall it)
+            name, module = order.pop(0)
+            group.start_node(name, module, params_files=[cfg, overrides])
+            group.wait_ready(name, timeout=60.0)
+            order.append((name, module))
         for name, module in order[:-1]:
             group.start_node(name, module, params_files=[cfg, overrides])
         for name, _ in order[:-1]:
             group.wait_ready(name, timeout=60.0)
         wanted = ("cmd/wrench", "localization/camera_fix", "reference/trajectory")
         mon.wait_for_publishers(wanted if lockstep else wanted[:2], timeout=30.0)
-        name, module = order[-1]
-        group.start_node(name, module, params_files=[cfg, overrides])
-        group.wait_ready(name, timeout=60.0)
+        if lockstep:
+            name, module = order[-1]
+            group.start_node(name, module, params_files=[cfg, overrides])
+            group.wait_ready(name, timeout=60.0)
         if not args.json:
             print(f"bsr-launch: {len(SIM_NODES)} nodes up ({'lockstep' if lockstep else 'realtime'}"
                   f", logs in {log_dir})", file=sys.stderr)
