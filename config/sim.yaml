@@ -167,6 +167,8 @@
       imu_yaw_offset_rad: 0.0
       # period of the /diagnostics status [s] (default 1.0; range [0.05, 60.0])
       diagnostics_period_s: 1.0
+      # half size of the window around the predicted marker searched first; the whole image when it gives no fix (0: always the whole image) [px] (default 48; range [0, 10000])
+      search_half_px: 48
       # process model: kinematic (unicycle, u and r random walks) or dynamic (u, r driven by the applied wrench through the identified model) (default kinematic; one of kinematic, dynamic)
       process_model: kinematic
       # position random-walk spectral density q_p (waves, side slip) [m^2/s] (default 1.0e-05; range [0.0, 10.0])

@@ -15,6 +15,7 @@ from bsr_localization.detection import (
     DetectionSettings,
     MarkerGeometry,
     detect,
+    detect_all,
     fix_from_image,
 )
 from bsr_model.config import ConfigError
@@ -247,6 +248,36 @@ def test_prepared_frames_are_the_clean_frame_plus_their_noise_window() -> None:
         np.testing.assert_array_equal(twin.render(pose), img)
     with pytest.raises(ValueError, match="out must be"):
         r.prepare(out=np.zeros((10, 10), np.uint8))
+
+
+def test_search_window_gives_the_whole_image_fix_and_falls_back() -> None:
+    """A window around the marker gives bit for bit the fix of the whole-image search (its
+    contour in image pixels is the same); a window that misses the marker, or cuts it, falls
+    back to the whole image; clutter outside the window is not even looked at."""
+    cam = CameraModel()
+    r = TopDownRenderer(cam, settings=RenderSettings(noise_std=2.0), seed=4)
+    for pose in _pool_grid(5, 4):
+        img = r.render(pose)
+        full = fix_from_image(img, cam)
+        assert full is not None
+        u, v = cam.project([pose[0], pose[1], cam.settings.marker_height_m])[0]
+        windows = [(int(u) + du - half, int(v) + dv - half, int(u) + du + half + 1,
+                    int(v) + dv + half + 1)
+                   for du, dv, half in ((0, 0, 48), (20, -25, 48), (0, 0, 15))]
+        windows.append((2, 2, 60, 60))  # the deck in a corner: misses the marker
+        for roi in windows:
+            win = fix_from_image(img, cam, roi=roi)
+            assert (win.x, win.y, win.yaw) == (full.x, full.y, full.yaw)
+            np.testing.assert_array_equal(win.detection.contour_px, full.detection.contour_px)
+    # a bright disc far away is a candidate of the whole-image search, not of the window
+    img = r.render([1.0, 1.0, 0.0])
+    u, v = cam.project([1.0, 1.0, cam.settings.marker_height_m])[0]
+    cv2.circle(img, (int(u) + 200, int(v) + 100), 14, 255, -1)
+    window = (int(u) - 48, int(v) - 48, int(u) + 49, int(v) + 49)
+    assert detect_all(img)[0].candidates == 2
+    assert detect_all(img, roi=window)[0].candidates == 1
+    with pytest.raises(ValueError, match="search window"):
+        detect_all(img, roi=(5000, 5000, 5100, 5100))
 
 
 def test_render_and_detect_are_fast() -> None:

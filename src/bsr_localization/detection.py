@@ -249,7 +249,7 @@ def polygon_centroid(pts: NDArray) -> tuple[float, float, float]:
         return float(m[0]), float(m[1]), 0.0
     ref = pts.mean(axis=0)
     x, y = pts[:, 0] - ref[0], pts[:, 1] - ref[1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    xn, yn = np.concatenate((x[1:], x[:1])), np.concatenate((y[1:], y[:1]))  # next vertex
     cross = x * yn - xn * y
     a = 0.5 * cross.sum()
     if abs(a) < 1e-300:
@@ -279,7 +279,20 @@ def as_mono8(image: NDArray) -> NDArray:
     raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {img.shape}")
 
 
-def detect_all(image: NDArray, settings: DetectionSettings | None = None) -> list[Detection]:
+def _window(shape: tuple[int, ...], roi: tuple[int, int, int, int] | None
+            ) -> tuple[int, int, int, int]:
+    h, w = shape[:2]
+    if roi is None:
+        return 0, 0, w, h
+    u0, v0, u1, v1 = (int(v) for v in roi)
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
+    if u1 - u0 < 3 or v1 - v0 < 3:
+        raise ValueError(f"search window {roi} leaves less than 3x3 px of the {w}x{h} image")
+    return u0, v0, u1, v1
+
+
+def detect_all(image: NDArray, settings: DetectionSettings | None = None,
+               roi: tuple[int, int, int, int] | None = None) -> list[Detection]:
     """All blobs that pass the pixel-space checks, best first (with a hole, then roundest).
 
     Parameters
@@ -288,6 +301,11 @@ def detect_all(image: NDArray, settings: DetectionSettings | None = None) -> lis
         mono8 ``(H, W)`` or bgr8 ``(H, W, 3)`` uint8.
     settings : DetectionSettings, optional
         Defaults to ``DetectionSettings()``.
+    roi : tuple of int, optional
+        Search window ``(u0, v0, u1, v1)`` [px] (columns ``u0 <= u < u1``, rows ``v0 <= v <
+        v1``, clipped to the image); the whole image if None. Blobs touching the window's
+        edge are refused, as blobs touching the image's edge are: a blob inside the window
+        gives exactly the contour (in image pixels) it has in the whole image.
 
     Returns
     -------
@@ -296,9 +314,10 @@ def detect_all(image: NDArray, settings: DetectionSettings | None = None) -> lis
     """
     s = settings or DetectionSettings()
     gray = as_mono8(image)
-    h, w = gray.shape
-    _, binary = cv2.threshold(gray, s.threshold, 255, cv2.THRESH_BINARY)
-    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    u0, v0, u1, v1 = _window(gray.shape, roi)
+    _, binary = cv2.threshold(gray[v0:v1, u0:u1], s.threshold, 255, cv2.THRESH_BINARY)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE,
+                                           offset=(u0, v0))
     if hierarchy is None:
         return []
     hier = hierarchy[0]
@@ -310,8 +329,8 @@ def detect_all(image: NDArray, settings: DetectionSettings | None = None) -> lis
         if not (s.min_area_px <= area <= s.max_area_px):
             continue
         pts = c.reshape(-1, 2)
-        if pts[:, 0].min() <= 0 or pts[:, 1].min() <= 0 or pts[:, 0].max() >= w - 1 \
-                or pts[:, 1].max() >= h - 1:
+        if pts[:, 0].min() <= u0 or pts[:, 1].min() <= v0 or pts[:, 0].max() >= u1 - 1 \
+                or pts[:, 1].max() >= v1 - 1:
             continue
         hull_perimeter = cv2.arcLength(cv2.convexHull(c), True)
         circ = 4.0 * math.pi * area / hull_perimeter**2 if hull_perimeter > 0 else 0.0
@@ -359,7 +378,8 @@ def detect(image: NDArray, settings: DetectionSettings | None = None) -> Detecti
 def fix_from_image(image: NDArray, camera: CameraModel,
                    settings: DetectionSettings | None = None,
                    marker: MarkerGeometry | None = None,
-                   plane_z: float | None = None) -> CameraFix | None:
+                   plane_z: float | None = None,
+                   roi: tuple[int, int, int, int] | None = None) -> CameraFix | None:
     """Detect the marker and return its position (and heading) in ``pool``.
 
     Parameters
@@ -374,6 +394,10 @@ def fix_from_image(image: NDArray, camera: CameraModel,
         Marker geometry.
     plane_z : float, optional
         Marker plane height [m]; default ``camera.settings.marker_height_m``.
+    roi : tuple of int, optional
+        Search window ``(u0, v0, u1, v1)`` [px] tried first (see :func:`detect_all`), e.g.
+        around the predicted marker; the whole image is searched when nothing in it makes
+        a fix. With one marker in view the fix is the same as without a window.
 
     Returns
     -------
@@ -391,6 +415,11 @@ def fix_from_image(image: NDArray, camera: CameraModel,
     if gray.shape != (camera.height, camera.width):
         raise ValueError(f"image is {gray.shape[1]}x{gray.shape[0]} px but the camera model "
                          f"expects {camera.width}x{camera.height}")
+    if roi is not None:
+        for det in detect_all(gray, s, roi):
+            fix = _fix_from_detection(det, camera, s, m, plane_z)
+            if fix is not None:
+                return fix
     for det in detect_all(gray, s):
         fix = _fix_from_detection(det, camera, s, m, plane_z)
         if fix is not None:

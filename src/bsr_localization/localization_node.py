@@ -95,6 +95,9 @@ LOCALIZATION_NODE_PARAMS: tuple[Param, ...] = (
           lo=-2.0 * math.pi, hi=2.0 * math.pi),
     Param("localization.diagnostics_period_s", 1.0, "period of the /diagnostics status [s]",
           lo=0.05, hi=60.0),
+    Param("localization.search_half_px", 48, "half size of the window around the predicted "
+          "marker searched first; the whole image when it gives no fix (0: always the whole "
+          "image) [px]", kind="int", lo=0, hi=10000),
 )
 _NODE_NAMES = {p.name for p in LOCALIZATION_NODE_PARAMS}
 _FILTER_NAMES = {p.name for p in LOCALIZATION_PARAMS}
@@ -108,11 +111,12 @@ class LocalizationNodeSettings:
     imu_wait_s: float = 0.05
     imu_yaw_offset_rad: float = 0.0
     diagnostics_period_s: float = 1.0
+    search_half_px: int = 48
 
     def __post_init__(self) -> None:
         validate(LOCALIZATION_NODE_PARAMS, {f"localization.{k}": getattr(self, k) for k in (
-            "use_camera_info", "imu_wait_s", "imu_yaw_offset_rad", "diagnostics_period_s")},
-            where="LocalizationNodeSettings")
+            "use_camera_info", "imu_wait_s", "imu_yaw_offset_rad", "diagnostics_period_s",
+            "search_half_px")}, where="LocalizationNodeSettings")
 
     @classmethod
     def from_flat(cls, values: Mapping[str, Any], where: str = "") -> LocalizationNodeSettings:
@@ -398,7 +402,7 @@ class LocalizationNode(Node):
         self._last_image_ns = ns
         t = self._t(ns)
         self._fuse_imu_until(ns)
-        fix = self._detect(msg)
+        fix = self._detect(msg, self._search_window(t))
         if fix is not None:
             self.counts["fixes"] += 1
             est = self.ekf.update_camera(t, fix)
@@ -417,10 +421,30 @@ class LocalizationNode(Node):
             self.ekf.update_imu(self._t(r_ns), yaw=yaw, yaw_rate=rate)
             self._imu_fused_ns = r_ns
 
-    def _detect(self, msg: Image) -> CameraFix | None:
+    def _search_window(self, t: float) -> tuple[int, int, int, int] | None:
+        """Pixel window around the filter's predicted marker position at ``t`` (None: whole
+        image, while the filter is not tracking or the prediction is out of view)."""
+        half = self.settings.search_half_px
+        if half <= 0 or not self.ekf.initialized:
+            return None
+        est = self.ekf.predict(t)
+        if est is None:
+            return None
+        z = self.camera.settings.marker_height_m
+        u, v = self.camera.project([float(est.state[0]), float(est.state[1]), z])[0]
+        if not (math.isfinite(u) and math.isfinite(v)):
+            return None
+        u0, v0 = int(math.floor(u)) - half, int(math.floor(v)) - half
+        u1, v1 = u0 + 2 * half + 1, v0 + 2 * half + 1
+        if u1 <= 3 or v1 <= 3 or u0 >= self.camera.width - 3 or v0 >= self.camera.height - 3:
+            return None
+        return u0, v0, u1, v1
+
+    def _detect(self, msg: Image, window: tuple[int, int, int, int] | None = None
+                ) -> CameraFix | None:
         try:
             img = image_to_array(msg)
-            return fix_from_image(img, self.camera, self.detection, self.marker)
+            return fix_from_image(img, self.camera, self.detection, self.marker, roi=window)
         except ValueError as exc:
             self.counts["bad_images"] += 1
             self._last_problem = f"image rejected: {exc}"
