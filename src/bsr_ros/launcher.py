@@ -60,7 +60,10 @@ def default_config(name: str = "sim.yaml") -> Path:
     return Path(__file__).resolve().parents[2] / "config" / name
 
 
-#: Real-time latency statistics "steady" start this long after the first thruster command [s].
+#: Niceness of the launcher's monitor thread in lockstep (it only observes the loop).
+MONITOR_NICE = 10
+
+#: Real-time latency statistics "steady" start this long after the reference starts [s].
 STEADY_AFTER_S = 2.0
 
 
@@ -82,8 +85,39 @@ class _Monitor:
     came cost this process most of a core in lockstep, on the same two cores the loop runs on.
     """
 
-    def __init__(self, namespace: str = "/bsr", command_timing: bool = True) -> None:
+    def __init__(self, namespace: str = "/bsr", command_timing: bool = True,
+                 nice: int = 0) -> None:
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
+
+        self._rclpy = rclpy
+        self._types = {"gt": Odometry, "fix": PoseWithCovarianceStamped,
+                       "diag": DiagnosticArray}
+        self.ref_start_ns: int | None = None
+        self.lock = threading.RLock()  # the decoded views take it inside metric code holding it
+        self._raw_gt: dict[int, bytes] = {}      # latest per stamp
+        self._raw_fix: dict[int, bytes] = {}     # latest per stamp
+        self._raw_diag: list[bytes] = []
+        self._decoded: dict[str, Any] = {}
+        self.gt_wall: dict[int, float] = {}
+        self.cmd_rx_ns: dict[int, int] = {}
+        self._stop = False
+        self._setup_error: BaseException | None = None
+        self._up = threading.Event()
+        # rclpy's context, node and DDS participant are made on the monitor's own thread, so
+        # that with ``nice`` > 0 (lockstep) it and the DDS threads it spawns yield the cores
+        # to the loop's nodes: an observer's deliveries then fill idle time
+        self._thread = threading.Thread(target=self._spin, args=(namespace, command_timing,
+                                                                 nice), daemon=True)
+        self._thread.start()
+        if not self._up.wait(60.0):
+            raise TimeoutError("the launcher's monitor node did not come up within 60 s")
+        if self._setup_error is not None:
+            raise self._setup_error
+
+    def _setup(self, namespace: str, command_timing: bool, nice: int) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Odometry
@@ -93,22 +127,17 @@ class _Monitor:
 
         from .qos import latched_qos
 
-        self._rclpy = rclpy
-        self._types = {"gt": Odometry, "fix": PoseWithCovarianceStamped,
-                       "diag": DiagnosticArray}
+        if nice > 0:
+            try:  # Linux: the niceness of this thread (and the threads it starts)
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            except OSError:
+                pass
+        rclpy = self._rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node("launch_monitor", namespace=namespace,
                                       context=self.context)
         deep = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-        self.ref_start_ns: int | None = None
-        self.lock = threading.RLock()  # the decoded views take it inside metric code holding it
-        self._raw_gt: dict[int, bytes] = {}      # latest per stamp
-        self._raw_fix: dict[int, bytes] = {}     # latest per stamp
-        self._raw_diag: list[bytes] = []
-        self._decoded: dict[str, Any] = {}
-        self.gt_wall: dict[int, float] = {}
-        self.cmd_rx_ns: dict[int, int] = {}
         n = self.node
         n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep, raw=True)
         n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
@@ -119,17 +148,21 @@ class _Monitor:
         n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
                               deep, raw=True)
         self._spinner = LeanSpinner(n, sigint=False)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._stop = False
-        self._thread.start()
 
     @staticmethod
     def _ns(stamp: Any) -> int:
         return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
-    def _spin(self) -> None:
+    def _spin(self, namespace: str, command_timing: bool, nice: int) -> None:
         from rclpy.executors import ExternalShutdownException
 
+        try:
+            self._setup(namespace, command_timing, nice)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by __init__
+            self._setup_error = exc
+            self._up.set()
+            return
+        self._up.set()
         try:
             while not self._stop and self._rclpy.ok(context=self.context):
                 self._spinner.spin_once(0.05)
@@ -438,7 +471,9 @@ def launch_sim(args: argparse.Namespace) -> int:
                                 "record.duration_s": float(duration)}
         nodes.append("recorder")
     overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n in nodes}))
-    mon = _Monitor(command_timing=args.realtime)
+    # lockstep: the monitor (an observer) runs niced; in real time it times the commands'
+    # arrival, which must not wait for a core
+    mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE)
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
     try:
