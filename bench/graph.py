@@ -38,8 +38,8 @@ def _launch(domain: int, *args: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="real-time run length [s]")
-    ap.add_argument("--lockstep-runs", type=int, default=3,
-                    help="lockstep runs (identical; their speed varies run to run) [default 3]")
+    ap.add_argument("--lockstep-runs", type=int, default=5,
+                    help="lockstep runs (identical; their speed varies run to run) [default 5]")
     args = ap.parse_args()
     with DomainLease() as domain:
         locks = [_launch(domain, "--trajectory", "pool_square", "--speed", "0.2")

@@ -280,9 +280,13 @@ class _Monitor:
         with self.lock:
             ks = sorted(self.gt_wall)
             out: dict[str, Any] = {"sim_per_wall": None}
-            if len(ks) >= 2:
-                wall = self.gt_wall[ks[-1]] - self.gt_wall[ks[0]]
-                out["sim_per_wall"] = (ks[-1] - ks[0]) * 1e-9 / wall if wall > 0 else None
+            span = ks
+            if realtime and self.ref_start_ns is not None:  # the run, not the start's bursts
+                span = [k for k in ks if k >= self.ref_start_ns] or ks
+            if len(span) >= 2:
+                wall = self.gt_wall[span[-1]] - self.gt_wall[span[0]]
+                out["sim_per_wall"] = ((span[-1] - span[0]) * 1e-9 / wall if wall > 0
+                                       else None)
             if realtime and ks:
                 first = min(self.cmd_rx_ns) if self.cmd_rx_ns else ks[-1]
                 if self.ref_start_ns is not None:

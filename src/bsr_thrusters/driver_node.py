@@ -222,20 +222,23 @@ class DriverNode(Node):
         cmd.header.frame_id = "base_link"
         cmd.name = list(self.geometry.names)
         cmd.effort = [float(t) for t in thrusts]
-        pwm = UInt16MultiArray()
-        pwm.layout.dim = [MultiArrayDimension(label="thruster", size=len(pulses),
-                                              stride=len(pulses))]
-        pwm.data = [int(p) for p in pulses]
-        applied = WrenchStamped()
-        applied.header.stamp = stamp
-        applied.header.frame_id = "base_link"
-        applied.wrench.force.x = float(wrench[0])
-        applied.wrench.torque.z = float(wrench[1])
         self._send_link(pulses, thrusts)
         self._pub_cmd.publish(cmd)
-        if self._pub_pwm.get_subscription_count():  # nobody on the loop reads it
+        # pwm and the applied wrench only to a listener (recorders, the localization's
+        # dynamic process model): a publish to nobody still costs the loop a tenth of a ms
+        if self._pub_pwm.get_subscription_count():
+            pwm = UInt16MultiArray()
+            pwm.layout.dim = [MultiArrayDimension(label="thruster", size=len(pulses),
+                                                  stride=len(pulses))]
+            pwm.data = [int(p) for p in pulses]
             self._pub_pwm.publish(pwm)
-        self._pub_applied.publish(applied)
+        if self._pub_applied.get_subscription_count():
+            applied = WrenchStamped()
+            applied.header.stamp = stamp
+            applied.header.frame_id = "base_link"
+            applied.wrench.force.x = float(wrench[0])
+            applied.wrench.torque.z = float(wrench[1])
+            self._pub_applied.publish(applied)
 
     def _send_link(self, pulses: np.ndarray, thrusts: np.ndarray) -> None:
         """Hand the pulses to the serial link (if any), armed while a thrust is non-zero."""
