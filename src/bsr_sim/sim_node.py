@@ -302,8 +302,9 @@ class SimNode(Node):
             clk = ClockMsg()
             clk.clock = stamp
             self._pub_clock.publish(clk)
-        if self._camera_on:
-            # the next frame's pose-free part now, while the loop computes the command
+        if self._camera_on and self._lockstep:
+            # the next frame's pose-free part now, while the loop computes the command (in
+            # real time once the command came: then it does not compete with the loop)
             self._camera.prepare_next()
 
     def _status(self) -> Any:
@@ -385,6 +386,8 @@ class SimNode(Node):
             now = time.monotonic()
             self._rt_changes.append((now, thrusts))
             self._thrusts_at = now
+            if self._camera_on:
+                self._camera.prepare_next()  # (at most once per frame)
             return
         stamp_ns = stamp_to_ns(msg.header.stamp)
         awaited = self.sim.k * self._period_ns
