@@ -265,3 +265,42 @@ def test_lockstep_odometry_equals_the_filter_fed_in_contract_order(ros_domain, n
     want[:, 2] = [_wrap(a) for a in want[:, 2]]
     print(f"{model}: max |odom - reference| {np.max(np.abs(got - want)):.2e}")
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
+def test_new_intrinsics_on_camera_info_are_used_from_the_next_image(ros_domain, node_procs):
+    """A camera_info with other intrinsics (principal point 40 px off) replaces the node's
+    camera model from the next image on; repeats of it change nothing. Reference: the poses
+    the frames were rendered at through that other camera (fixes within 1 cm), and the error
+    the default intrinsics would have (over 10 cm)."""
+    import dataclasses
+
+    from bsr_localization.camera import CameraSettings
+    from bsr_localization.detection import fix_from_image
+
+    node_procs.start_node("localization", "bsr_localization.localization_node")
+    node_procs.wait_ready("localization", timeout=30)
+    other = CameraModel(dataclasses.replace(CameraSettings(), cx=CameraSettings().cx + 40.0))
+    renderer = TopDownRenderer(other, settings=RenderSettings(noise_std=0.0), seed=0)
+    frames = [renderer.render(_pose(k), noise=False) for k in range(6)]
+    wrong = fix_from_image(frames[3], CameraModel())
+    assert math.hypot(wrong.x - _pose(3)[0], wrong.y - _pose(3)[1]) > 0.1
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        fixes = client.subscribe("localization/camera_fix", PoseWithCovarianceStamped)
+        pub_img = client.publisher("camera/image_raw", Image, qos=sensor_qos(2))
+        pub_info = client.publisher("camera/camera_info", CameraInfo, qos=sensor_qos())
+        pub_imu = client.publisher("imu/data", Imu, qos=sensor_qos())
+        for pub in (pub_img, pub_info, pub_imu):
+            client.wait_for_subscribers(pub)
+        info = _camera_info(other)
+        for k in range(6):
+            info.header.stamp = _stamp(k)
+            pub_info.publish(info)
+            client.spin_for(0.2)  # the info before the image (it applies from the next one)
+            pub_imu.publish(_imu(k))
+            pub_img.publish(_image(k, frames[k]))
+            client.wait_for(lambda n=k + 1: len(fixes) >= n, timeout=10,
+                            what=f"camera fix for frame {k}")
+    err = [math.hypot(m.pose.pose.position.x - _pose(k)[0],
+                      m.pose.pose.position.y - _pose(k)[1]) for k, m in enumerate(fixes)]
+    print(f"fix errors with the new intrinsics [mm]: {[round(e * 1e3, 2) for e in err]}")
+    assert max(err) <= 0.01

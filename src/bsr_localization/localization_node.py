@@ -43,6 +43,7 @@ from nav_msgs.msg import Odometry
 from numpy.typing import NDArray
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, Imu
 
 from bsr_model.config import ConfigError, Param, validate
@@ -207,11 +208,16 @@ class LocalizationNode(Node):
         self._pub_odom = self.create_publisher(Odometry, "odom", sensor_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos())
-        # IMU first: when both are ready in one wait, the reading is taken before the image
+        # IMU first: when both are ready in one wait, the reading is taken before the image;
+        # camera_info after the image (the odometry waits for the image, not for the info,
+        # which repeats the same intrinsics; a change takes effect from the next image)
         self.create_subscription(Imu, "imu/data", self._on_imu, sensor_qos(50))
-        self.create_subscription(CameraInfo, "camera/camera_info", self._on_camera_info,
-                                 sensor_qos())
         self.create_subscription(Image, "camera/image_raw", self._on_image, sensor_qos(2))
+        # serialized: a repetition of the last one (the same bytes after the header's stamp)
+        # is recognised without deserializing it
+        self.create_subscription(CameraInfo, "camera/camera_info", self._on_camera_info,
+                                 sensor_qos(), raw=True)
+        self._info_raw: bytes | None = None
         if self.filter_settings.process_model == "dynamic":
             self.create_subscription(WrenchStamped, "thrusters/wrench_applied",
                                      self._on_wrench, command_qos())
@@ -257,8 +263,18 @@ class LocalizationNode(Node):
         return (ns - self._t0_ns) * 1e-9
 
     # ------------------------------------------------------------------ inputs
-    def _on_camera_info(self, msg: CameraInfo) -> None:
+    def _on_camera_info(self, raw: bytes) -> None:
         if not self.settings.use_camera_info:
+            return
+        # CDR: 4 bytes of encapsulation, the stamp (8), then frame_id and the intrinsics
+        if self._info_raw is not None and raw[12:] == self._info_raw:
+            return
+        self._info_raw = raw[12:]
+        try:
+            msg = deserialize_message(raw, CameraInfo)
+        except Exception as exc:  # noqa: BLE001 - a malformed message is counted, not fatal
+            self.counts["camera_info_rejected"] += 1
+            self._last_problem = f"camera_info rejected: {exc}"
             return
         key = (tuple(msg.k), tuple(msg.d), msg.width, msg.height, msg.distortion_model)
         if key == self._info_key:
