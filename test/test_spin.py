@@ -179,3 +179,39 @@ def test_node_process_answers_parameters_and_stops_on_sigint(ros_domain, node_pr
     code = proc.popen.wait(timeout=5.0)
     assert code == 0
     assert time.monotonic() - t0 < 2.0
+
+
+def test_loop_cpu_plan_alternates_and_can_be_switched_off(monkeypatch) -> None:
+    from bsr_ros.procs import loop_cpu_plan
+
+    names = ["simulator", "localization", "controller", "thruster_driver"]
+    monkeypatch.delenv("BSR_PIN_CPUS", raising=False)
+    assert loop_cpu_plan(names, [3, 1]) == {"simulator": "1", "localization": "3",
+                                            "controller": "1", "thruster_driver": "3"}
+    assert loop_cpu_plan(names, range(8)) == {n: str(i) for i, n in enumerate(names)}
+    assert loop_cpu_plan(names, [0]) == {}
+    monkeypatch.setenv("BSR_PIN_CPUS", "0")
+    assert loop_cpu_plan(names, [0, 1]) == {}
+
+
+def test_node_process_runs_on_the_cpus_it_is_given(ros_domain, node_procs) -> None:
+    """BSR_CPUS pins every thread of a node process (rclpy's and DDS's included, which start
+    after it is applied); a bad value is reported and the node still starts."""
+    import os
+
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    cfg = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+    proc = node_procs.start_node("thruster_driver", "bsr_thrusters.driver_node",
+                                 params_files=[cfg],
+                                 env=dict(ros_domain, BSR_CPUS=str(cpu)))
+    node_procs.wait_ready("thruster_driver", timeout=30)
+    tids = os.listdir(f"/proc/{proc.pid}/task")
+    assert len(tids) > 3  # rclpy and DDS threads
+    for tid in tids:
+        assert os.sched_getaffinity(int(tid)) == {cpu}, tid
+    bad = node_procs.start_node("bad_cpus", "bsr_thrusters.driver_node", params_files=[cfg],
+                                env=dict(ros_domain, BSR_CPUS="x"))
+    deadline = time.monotonic() + 30
+    while "not applied" not in bad.output() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert "BSR_CPUS='x' not applied" in bad.output()

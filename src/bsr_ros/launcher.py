@@ -40,7 +40,13 @@ from bsr_sim.runner import (
     write_outputs,
 )
 
-from .procs import ProcessDiedError, ProcessGroup, single_thread_math_env
+from .procs import (
+    CPUS_ENV,
+    ProcessDiedError,
+    ProcessGroup,
+    loop_cpu_plan,
+    single_thread_math_env,
+)
 from .spin import LeanSpinner
 
 __all__ = ["SIM_NODES", "default_config", "main"]
@@ -463,6 +469,12 @@ def launch_sim(args: argparse.Namespace) -> int:
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.update(single_thread_math_env())
     env["PYTHONUNBUFFERED"] = "1"
+    # the loop's nodes on alternating CPUs (loop_cpu_plan); the others where they like
+    pins = loop_cpu_plan(["simulator", "localization", "controller", "thruster_driver"])
+
+    def node_env(name: str) -> dict[str, str]:
+        return dict(env, **{CPUS_ENV: pins[name]}) if name in pins else env
+
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="bsr-launch-"))
     log_dir.mkdir(parents=True, exist_ok=True)
     # command-line choices as a second parameter file with node-specific sections: a
@@ -499,18 +511,18 @@ def launch_sim(args: argparse.Namespace) -> int:
             # the trajectory publisher first (start_on = controller_ready): no process starts,
             # and no DDS participant joins, while the loop runs (each did stall it)
             name, module = order.pop(0)
-            group.start_node(name, module, params_files=[cfg, overrides])
+            group.start_node(name, module, params_files=[cfg, overrides], env=node_env(name))
             group.wait_ready(name, timeout=60.0)
             order.append((name, module))
         for name, module in order[:-1]:
-            group.start_node(name, module, params_files=[cfg, overrides])
+            group.start_node(name, module, params_files=[cfg, overrides], env=node_env(name))
         for name, _ in order[:-1]:
             group.wait_ready(name, timeout=60.0)
         wanted = ("cmd/wrench", "localization/camera_fix", "reference/trajectory")
         mon.wait_for_publishers(wanted if lockstep else wanted[:2], timeout=30.0)
         if lockstep:
             name, module = order[-1]
-            group.start_node(name, module, params_files=[cfg, overrides])
+            group.start_node(name, module, params_files=[cfg, overrides], env=node_env(name))
             group.wait_ready(name, timeout=60.0)
         if not args.json:
             print(f"bsr-launch: {len(SIM_NODES)} nodes up ({'lockstep' if lockstep else 'realtime'}"

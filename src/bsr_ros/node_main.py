@@ -9,7 +9,9 @@
 line :func:`bsr_ros.procs.ProcessGroup.wait_ready` waits for) and spins until Ctrl-C /
 SIGTERM / an external shutdown, or until a callback raises :class:`NodeExit`. The spin is
 :func:`bsr_ros.spin.spin` (one reused wait set); ``BSR_EXECUTOR=rclpy`` in the environment
-selects rclpy's ``SingleThreadedExecutor`` instead, for comparison.
+selects rclpy's ``SingleThreadedExecutor`` instead, for comparison. ``BSR_CPUS`` (e.g.
+``"0"`` or ``"0,1"``) pins the process to those CPUs before rclpy starts
+(:func:`bsr_ros.procs.loop_cpu_plan`; a bad value is reported and ignored).
 
 Exit status: 0 after a shutdown request or ``NodeExit(0)``; 2 when the node cannot start
 (a :class:`bsr_model.config.ConfigError` or any other error while parsing the arguments or
@@ -27,7 +29,7 @@ from typing import Any
 
 from bsr_model.config import ConfigError
 
-from .procs import EXIT_CONFIG, EXIT_FAILURE, ready_line
+from .procs import CPUS_ENV, EXIT_CONFIG, EXIT_FAILURE, ready_line
 from .spin import spin
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILURE", "NodeExit", "run"]
@@ -77,6 +79,16 @@ def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
     from rclpy.executors import ExternalShutdownException
 
     label = _label(node_factory, name)
+    cpus = os.environ.get(CPUS_ENV, "").strip()
+    if cpus:  # before rclpy starts its (and DDS's) threads, so that they all inherit it
+        try:
+            mask = {int(c) for c in cpus.split(",")}
+            os.sched_setaffinity(0, mask)
+            for tid in os.listdir("/proc/self/task"):  # threads started on import (BLAS)
+                os.sched_setaffinity(int(tid), mask)
+        except (ValueError, OSError) as exc:
+            print(f"{label}: {CPUS_ENV}={cpus!r} not applied: {exc}", file=sys.stderr,
+                  flush=True)
     try:
         rclpy.init(args=args)
     except Exception as exc:  # rcl refuses the command line or a params file

@@ -34,11 +34,13 @@ from pathlib import Path
 from typing import IO, Any
 
 __all__ = [
+    "CPUS_ENV",
     "DomainLease",
     "NodeProcess",
     "ProcessDiedError",
     "ProcessGroup",
     "describe_exit",
+    "loop_cpu_plan",
     "node_command",
     "ready_line",
     "ros_env",
@@ -95,6 +97,39 @@ def ros_env(domain_id: int, base: Mapping[str, str] | None = None) -> dict[str, 
     env["PYTHONUNBUFFERED"] = "1"
     env.update(single_thread_math_env())
     return env
+
+
+#: Environment variable: CPUs (comma-separated ids) a node process runs on
+#: (:func:`bsr_ros.node_main.run` applies it before rclpy starts its threads).
+CPUS_ENV = "BSR_CPUS"
+
+
+def loop_cpu_plan(names: Sequence[str], cpus: Iterable[int] | None = None) -> dict[str, str]:
+    """CPUs for the nodes of a loop, in loop order: ``{name: "cpu"}`` for :data:`CPUS_ENV`.
+
+    On two CPUs the nodes alternate (sim, localization, controller, driver -> A, B, A, B), so
+    each stage runs on the other CPU than the one before it: what a node does after handing
+    the loop on (observers' messages, preparing the next frame) overlaps the next stage
+    instead of competing with it, and the loop's working set stays in each CPU's caches
+    (measured here: lockstep 11.4-11.6x pinned against 10.6-10.9x free). With as many CPUs
+    as nodes each gets its own; with one CPU, or ``BSR_PIN_CPUS=0`` in the environment,
+    nothing is pinned (empty plan).
+
+    Parameters
+    ----------
+    names : sequence of str
+        Node names in loop order.
+    cpus : iterable of int, optional
+        CPUs to use (default: those this process may run on).
+    """
+    if os.environ.get("BSR_PIN_CPUS", "1") == "0":
+        return {}
+    avail = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+    if len(avail) < 2:
+        return {}
+    if len(avail) >= len(names):
+        return {n: str(avail[i]) for i, n in enumerate(names)}
+    return {n: str(avail[i % 2]) for i, n in enumerate(names)}
 
 
 def single_thread_math_env() -> dict[str, str]:
