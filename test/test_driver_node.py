@@ -225,20 +225,38 @@ def test_serial_backend_drives_the_emulated_mcu_and_keeps_it_fed(ros_domain, nod
         fu, fr = 1.0, 0.05
         front, back = fu / 4 - fr / (4 * A), fu / 4 + fr / (4 * A)
         want = tuple(round(_expected_pulse(t)) for t in (front, front, back, back))
+        watch = rosproc.StallWatch()
         with RosTestClient(ros_domain, procs=node_procs) as client:
             pub = client.publisher("cmd/wrench", WrenchStamped)
             client.wait_for_subscribers(pub)
-            t_sent = time.monotonic()
-            pub.publish(_wrench(1, fu, fr))
-            client.spin_for(0.05)
-            assert emu.wait_for(lambda e: e.pulses_us == want, timeout=5), emu.pulses_us
-            # one wrench, then silence: the driver repeats it past the firmware's 150 ms
-            # watchdog until its own 1 s timeout, then sends neutral, disarmed
-            assert emu.wait_for(lambda e: e.pulses_us == (1500,) * 4, timeout=5)
-            held = time.monotonic() - t_sent
-            print(f"serial: command held {held:.3f} s (driver timeout 1.0 s)")
-            assert 0.9 <= held <= 1.3
-            client.spin_for(0.3)
-            assert emu.watchdog_trips == 0
+            try:
+                # a firmware-watchdog trip while this machine stalled as a whole (its own
+                # threads, the emulator's among them, not running) is repeated, at most twice
+                for attempt in range(3):
+                    trips0, n0 = emu.watchdog_trips, len(emu.accepted)
+                    t_sent = time.monotonic()
+                    pub.publish(_wrench(1 + attempt, fu, fr))
+                    client.spin_for(0.05)
+                    assert emu.wait_for(lambda e: e.pulses_us == want, timeout=5), emu.pulses_us
+                    # one wrench, then silence: the driver repeats it past the firmware's
+                    # 150 ms watchdog until its own 1 s timeout, then sends neutral, disarmed
+                    assert emu.wait_for(lambda e: e.pulses_us == (1500,) * 4, timeout=5)
+                    held = time.monotonic() - t_sent
+                    client.spin_for(0.3)
+                    t_end = time.monotonic()
+                    frames = [t for t, _ in list(emu.accepted)[n0:]]
+                    gap = max((b - a for a, b in zip(frames[:-1], frames[1:], strict=True)),
+                              default=0.0)
+                    trips = emu.watchdog_trips - trips0
+                    stall = watch.spoiled(t_sent, t_end)
+                    print(f"serial: command held {held:.3f} s (driver timeout 1.0 s), "
+                          f"{len(frames)} frames, longest gap {gap * 1e3:.0f} ms, watchdog "
+                          f"trips {trips}, machine stall {stall * 1e3:.0f} ms")
+                    assert 0.9 <= held <= 1.3
+                    if trips == 0 or not stall:
+                        break
+            finally:
+                watch.close()
+            assert trips == 0
     finally:
         emu.stop()
