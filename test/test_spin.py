@@ -215,3 +215,32 @@ def test_node_process_runs_on_the_cpus_it_is_given(ros_domain, node_procs) -> No
     while "not applied" not in bad.output() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert "BSR_CPUS='x' not applied" in bad.output()
+
+
+def test_cpu_latency_request_is_held_and_dropped(tmp_path) -> None:
+    """The PM QoS request reads back from the kernel while held (0 us) and is gone after
+    close; a missing device or a bad value is refused with the reason."""
+    import os
+    import struct
+
+    from bsr_ros.procs import CPU_LATENCY_DEVICE, CpuLatencyRequest
+
+    missing = CpuLatencyRequest(0, device=str(tmp_path / "no_such_device"))
+    assert not missing.active and "no_such_device" in missing.reason
+    with pytest.raises(ValueError, match="latency_us"):
+        CpuLatencyRequest(-5)
+    if not os.access(CPU_LATENCY_DEVICE, os.R_OK | os.W_OK):
+        pytest.skip(f"{CPU_LATENCY_DEVICE} not accessible here")
+
+    def current() -> int:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_RDONLY)
+        try:
+            return struct.unpack("i", os.read(fd, 4))[0]
+        finally:
+            os.close(fd)
+
+    before = current()
+    with CpuLatencyRequest(0) as req:
+        assert req.active
+        assert current() == 0
+    assert current() == before

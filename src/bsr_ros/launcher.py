@@ -42,6 +42,7 @@ from bsr_sim.runner import (
 
 from .procs import (
     CPUS_ENV,
+    CpuLatencyRequest,
     ProcessDiedError,
     ProcessGroup,
     loop_cpu_plan,
@@ -492,6 +493,18 @@ def launch_sim(args: argparse.Namespace) -> int:
     mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE)
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
+    # real time: keep the CPUs out of deep idle states while the loop runs (CpuLatencyRequest;
+    # BSR_CPU_LATENCY_US sets the bound in us, "off" leaves the CPUs alone)
+    latency_req: CpuLatencyRequest | None = None
+    want_us = os.environ.get("BSR_CPU_LATENCY_US", "0").strip()
+    if not lockstep and want_us != "off":
+        try:
+            latency_req = CpuLatencyRequest(int(want_us))
+        except ValueError as exc:
+            raise SystemExit(f"bsr-launch: BSR_CPU_LATENCY_US={want_us!r}: {exc}") from exc
+        if not latency_req.active:
+            print(f"bsr-launch: CPU wake-up latency not bounded ({latency_req.reason}); "
+                  f"real-time latency will be higher", file=sys.stderr)
     try:
         # Lockstep: the simulator starts last, once the monitor is matched with the other
         # nodes, and it steps only once the monitor is matched with it too
@@ -547,6 +560,8 @@ def launch_sim(args: argparse.Namespace) -> int:
         failed = " ".join(str(exc).split())[:400]
     finally:
         group.stop_all(sigint_timeout=10.0)  # the recorder writes its index on SIGINT
+        if latency_req is not None:
+            latency_req.close()
     try:
         if failed:
             print(f"bsr-launch: {failed}", file=sys.stderr)

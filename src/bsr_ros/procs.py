@@ -24,6 +24,7 @@ import errno
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -35,6 +36,8 @@ from typing import IO, Any
 
 __all__ = [
     "CPUS_ENV",
+    "CPU_LATENCY_DEVICE",
+    "CpuLatencyRequest",
     "DomainLease",
     "NodeProcess",
     "ProcessDiedError",
@@ -130,6 +133,72 @@ def loop_cpu_plan(names: Sequence[str], cpus: Iterable[int] | None = None) -> di
     if len(avail) >= len(names):
         return {n: str(avail[i]) for i, n in enumerate(names)}
     return {n: str(avail[i % 2]) for i, n in enumerate(names)}
+
+
+#: Linux PM QoS device: while a process holds it open with a value written, no CPU enters
+#: an idle state whose wake-up takes longer than that many microseconds.
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+class CpuLatencyRequest:
+    """Hold a PM QoS CPU wake-up latency request (the standard real-time tuning that
+    ``cyclictest`` and the ROS 2 real-time guides use) while the object is open.
+
+    In real time the loop sleeps most of each 50 ms cycle, and each hop then wakes a CPU from
+    its idle state: measured here, with the request at 0 us (the CPUs poll instead of
+    halting) the image-to-command latency was median 5.9-6.3 ms, p99 7.9-8.5 ms, against
+    6.8-7.2 ms and 12.2-12.4 ms without. The cost: idle CPUs keep running (power, and the
+    host of a virtual machine sees them busy).
+
+    Parameters
+    ----------
+    latency_us : int
+        Longest acceptable wake-up latency [us] (0: never sleep deeper than polling).
+    device : str
+        The PM QoS device (default :data:`CPU_LATENCY_DEVICE`).
+
+    Attributes
+    ----------
+    active : bool
+        Whether the request is held.
+    reason : str
+        Why not, when it is not (no such device, no permission).
+    """
+
+    def __init__(self, latency_us: int = 0, device: str = CPU_LATENCY_DEVICE) -> None:
+        if isinstance(latency_us, bool) or not isinstance(latency_us, int) or latency_us < 0:
+            raise ValueError(f"latency_us must be a non-negative integer, got {latency_us!r}")
+        self.latency_us = latency_us
+        self.reason = ""
+        self._fd: int | None = None
+        try:
+            fd = os.open(device, os.O_WRONLY)
+        except OSError as exc:
+            self.reason = f"{device}: {exc.strerror or exc}"
+            return
+        try:
+            os.write(fd, struct.pack("i", latency_us))
+        except OSError as exc:
+            os.close(fd)
+            self.reason = f"{device}: {exc.strerror or exc}"
+            return
+        self._fd = fd
+
+    @property
+    def active(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        """Drop the request (the kernel drops it too when the process ends)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> CpuLatencyRequest:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def single_thread_math_env() -> dict[str, str]:
