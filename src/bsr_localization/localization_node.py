@@ -309,6 +309,11 @@ class LocalizationNode(Node):
             del self._imu[: len(self._imu) - _IMU_BUFFER]
         self._imu_wall = time.monotonic()
         self._imu_latest_ns = ns if self._imu_latest_ns is None else max(self._imu_latest_ns, ns)
+        self._after_input()
+
+    def _after_input(self) -> None:
+        """After a new IMU reading or applied wrench: process the held image if it can be
+        now, else fuse ahead (lockstep) and prefetch the next time update."""
         if self._pending is not None and self._ready_for(self._pending[0]):
             self._process_pending()
         else:
@@ -327,11 +332,7 @@ class LocalizationNode(Node):
             ns = stamp_to_ns(msg.header.stamp)
             self.ekf.set_input(self._t(ns), tau)
             self._input_ns = ns if self._input_ns is None else max(self._input_ns, ns)
-            if self._pending is not None and self._ready_for(self._pending[0]):
-                self._process_pending()
-            else:
-                self._fuse_ahead()
-                self._prefetch()
+            self._after_input()
 
     def _input_missing(self, ns: int) -> bool:
         """Lockstep, dynamic model: the applied wrench that holds over the last interval up
@@ -375,13 +376,11 @@ class LocalizationNode(Node):
             self._fuse_imu_until(r[0])
 
     def _on_image(self, msg: Image) -> None:
-        ns = stamp_to_ns(msg.header.stamp)
         if self._pending is not None:  # a newer frame: do not hold the older one any longer
             self._process_pending()
-        imu_missing = self._imu_latest_ns is None or self._imu_latest_ns < ns
-        if self._lockstep and self._input_missing(ns):
-            imu_missing = True  # held as for a missing reading (same wait, same bound)
-        if self._wait_timer is not None and imu_missing and (
+        # its IMU reading (in lockstep also its interval's applied wrench) has not come yet
+        not_ready = not self._ready_for(msg)
+        if self._wait_timer is not None and not_ready and (
                 self._lockstep or (self._imu_latest_ns is not None
                                    and time.monotonic() - self._imu_wall < _IMU_ALIVE_S)):
             self._pending = (msg, time.monotonic())
