@@ -98,10 +98,11 @@ class _Monitor:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
         from nav_msgs.msg import Odometry
+        from trajectory_msgs.msg import MultiDOFJointTrajectory
 
         self._rclpy = rclpy
         self._types = {"gt": Odometry, "fix": PoseWithCovarianceStamped,
-                       "diag": DiagnosticArray}
+                       "diag": DiagnosticArray, "ref": MultiDOFJointTrajectory}
         self.ref_start_ns: int | None = None
         self.lock = threading.RLock()  # the decoded views take it inside metric code holding it
         self._raw_gt: dict[int, bytes] = {}      # latest per stamp
@@ -125,12 +126,8 @@ class _Monitor:
             raise self._setup_error
 
     def _setup(self, namespace: str, command_timing: bool, nice: int) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import PoseWithCovarianceStamped
-        from nav_msgs.msg import Odometry
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
-        from trajectory_msgs.msg import MultiDOFJointTrajectory
 
         from .qos import latched_qos
 
@@ -145,14 +142,14 @@ class _Monitor:
         self.node = rclpy.create_node("launch_monitor", namespace=namespace,
                                       context=self.context)
         deep = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
-        n = self.node
-        n.create_subscription(Odometry, "sim/ground_truth", self._on_gt, deep, raw=True)
-        n.create_subscription(MultiDOFJointTrajectory, "reference/trajectory", self._on_ref,
+        n, t = self.node, self._types
+        n.create_subscription(t["gt"], "sim/ground_truth", self._on_gt, deep, raw=True)
+        n.create_subscription(t["ref"], "reference/trajectory", self._on_ref,
                               latched_qos(), raw=True)
-        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, deep, raw=True)
+        n.create_subscription(t["diag"], "/diagnostics", self._on_diag, deep, raw=True)
         if command_timing:  # only the real-time latency needs it: one wake-up less per step
             n.create_subscription(JointState, "thrusters/command", self._on_cmd, deep, raw=True)
-        n.create_subscription(PoseWithCovarianceStamped, "localization/camera_fix", self._on_fix,
+        n.create_subscription(t["fix"], "localization/camera_fix", self._on_fix,
                               deep, raw=True)
         self._spinner = LeanSpinner(n, sigint=False)
 
@@ -303,11 +300,13 @@ class _Monitor:
                           and k >= min(self.cmd_rx_ns)]
                 steady = [k for k in loop if k >= first + settle_s * 1e9]
 
+                def is_missed(k: int) -> bool:  # no command, or after the next measurement
+                    return k not in self.cmd_rx_ns or self.cmd_rx_ns[k] - k > period_s * 1e9
+
                 def stats(cycles: list[int]) -> tuple[dict[str, float] | None, int]:
                     lat = np.array([(self.cmd_rx_ns[k] - k) * 1e-6 for k in cycles
                                     if k in self.cmd_rx_ns])
-                    missed = sum(1 for k in cycles if k not in self.cmd_rx_ns
-                                 or self.cmd_rx_ns[k] - k > period_s * 1e9)
+                    missed = sum(1 for k in cycles if is_missed(k))
                     summary = ({"median": float(np.median(lat)),
                                 "p99": float(np.percentile(lat, 99)),
                                 "max": float(lat.max())} if lat.size else None)
@@ -316,8 +315,7 @@ class _Monitor:
                 out["latency_ms"], out["missed_cycles"] = stats(loop)
                 # when they were, in seconds after the start
                 out["missed_at_s"] = [round((k - first) * 1e-9, 3) for k in loop
-                                      if k not in self.cmd_rx_ns
-                                      or self.cmd_rx_ns[k] - k > period_s * 1e9]
+                                      if is_missed(k)]
                 out["cycles"] = len(loop)
                 out["startup_cycles"] = len(ks) - 1 - len(loop)
                 out["startup_missed"] = stats(before)[1]  # from the first command on
@@ -338,12 +336,7 @@ class _Monitor:
                 "max_m": float(err.max()), "rate": len(ks) / max(n_img, 1)}
 
     def _on_ref(self, raw: bytes) -> None:
-        k = _stamp_of_cdr(raw)  # only the start time: deserializing it all took ~50 ms
-        if k is None:
-            from rclpy.serialization import deserialize_message
-            from trajectory_msgs.msg import MultiDOFJointTrajectory
-
-            k = self._ns(deserialize_message(raw, MultiDOFJointTrajectory).header.stamp)
+        k = self._key(raw, "ref")  # only the start time: deserializing it all took ~50 ms
         with self.lock:
             self.ref_start_ns = k
 
