@@ -217,6 +217,60 @@ def test_node_process_runs_on_the_cpus_it_is_given(ros_domain, node_procs) -> No
     assert "BSR_CPUS='x' not applied" in bad.output()
 
 
+def test_loop_rt_plan_rises_along_the_loop_and_refuses_bad_bases(monkeypatch) -> None:
+    from bsr_ros.procs import loop_rt_plan
+
+    names = ["simulator", "localization", "controller", "thruster_driver"]
+    monkeypatch.delenv("BSR_RT_PRIORITY", raising=False)
+    assert loop_rt_plan(names) == {"simulator": "10", "localization": "11",
+                                   "controller": "12", "thruster_driver": "13"}
+    monkeypatch.setenv("BSR_RT_PRIORITY", "96")
+    assert loop_rt_plan(names)["thruster_driver"] == "99"
+    monkeypatch.setenv("BSR_RT_PRIORITY", "off")
+    assert loop_rt_plan(names) == {}
+    monkeypatch.setenv("BSR_RT_PRIORITY", "97")
+    with pytest.raises(ValueError, match=r"97\.\.100 must lie in 1\.\.99"):
+        loop_rt_plan(names)
+    monkeypatch.setenv("BSR_RT_PRIORITY", "high")
+    with pytest.raises(ValueError, match="BSR_RT_PRIORITY='high': not an integer"):
+        loop_rt_plan(names)
+
+
+def test_node_process_runs_under_the_fifo_priority_it_is_given(ros_domain, node_procs) -> None:
+    """BSR_RT_PRIO puts every thread of a node process (rclpy's and DDS's included) under
+    SCHED_FIFO at that priority; a bad value is reported and the node still starts."""
+    import os
+
+    cfg = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+    proc = node_procs.start_node("thruster_driver", "bsr_thrusters.driver_node",
+                                 params_files=[cfg], env=dict(ros_domain, BSR_RT_PRIO="12"))
+    node_procs.wait_ready("thruster_driver", timeout=30)
+    if "not applied" in proc.output():
+        pytest.skip(f"SCHED_FIFO not permitted here: {proc.output().strip()[-200:]}")
+    tids = os.listdir(f"/proc/{proc.pid}/task")
+    assert len(tids) > 3  # rclpy and DDS threads
+    for tid in tids:
+        assert os.sched_getscheduler(int(tid)) == os.SCHED_FIFO, tid
+        assert os.sched_getparam(int(tid)).sched_priority == 12, tid
+    bad = node_procs.start_node("bad_prio", "bsr_thrusters.driver_node", params_files=[cfg],
+                                env=dict(ros_domain, BSR_RT_PRIO="0"))
+    bad.wait_for_line(r"^thruster_driver: ready\s*$", 30)  # the same node, started anyway
+    assert "BSR_RT_PRIO='0' (SCHED_FIFO) not applied" in bad.output()
+    assert all(os.sched_getscheduler(int(t)) == os.SCHED_OTHER
+               for t in os.listdir(f"/proc/{bad.pid}/task"))
+
+
+def test_launcher_refuses_a_bad_rt_priority_base(ros_domain) -> None:
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "bsr_ros.launcher", "sim", "--realtime",
+                          "--duration", "1"], env=dict(ros_domain, BSR_RT_PRIORITY="99"),
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "BSR_RT_PRIORITY=99" in res.stderr and "1..99" in res.stderr
+
+
 def test_cpu_latency_request_is_held_and_dropped(tmp_path) -> None:
     """The PM QoS request reads back from the kernel while held (0 us) and is gone after
     close; a missing device or a bad value is refused with the reason."""

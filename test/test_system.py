@@ -118,6 +118,26 @@ def test_launcher_refuses_bad_input_with_one_line(ros_domain, tmp_path):
     assert "mpc.npp" in res.stderr
 
 
+def test_realtime_launch_runs_the_reference_and_counts_its_cycles(ros_domain, tmp_path):
+    """``bsr-launch sim --realtime`` end to end (loop nodes under SCHED_FIFO where permitted,
+    the CPU wake-up latency request held): the run is the reference's ``--duration`` at
+    20 Hz, every cycle of it answered or counted missed, the robot tracking inside the pool.
+    No timing is asserted (bench/graph.py measures it)."""
+    logs = tmp_path / "logs"
+    res = _launch(ros_domain, "--trajectory", "pool_line", "--speed", "0.1", "--realtime",
+                  "--duration", "4", "--json", "--log-dir", str(logs), timeout=180.0)
+    assert res.returncode == 0, res.stderr[-2000:]
+    row = json.loads(res.stdout.strip().splitlines()[-1])["runs"][0]
+    t = row["timing"]
+    assert 75 <= t["cycles"] <= 81, t  # 4 s at 20 Hz, both ends in
+    assert t["latency_ms"] is not None and 0 <= t["missed_cycles"] <= t["cycles"]
+    assert all(0.0 <= s <= 4.05 for s in t["missed_at_s"]), t
+    assert row["inside_pool"]
+    for name in ("simulator", "localization", "controller", "thruster_driver"):
+        log = (logs / f"{name}.log").read_text()
+        assert "crashed" not in log, log[-1000:]
+
+
 # ----------------------------------------------------------------------------- realtime
 def _start_realtime_graph(procs, tmp_path: Path, trajectory: str = "pool_line") -> Path:
     tr = make_trajectory(trajectory)

@@ -600,7 +600,7 @@ def _run_robot_sim(args: argparse.Namespace, env: dict[str, str], cfg: Path, ove
         run = _run_result(mon, ref, model, args.controller, duration)
         row = metrics(run)
         row["camera_fix"] = mon.camera_fix_stats()
-        row["timing"] = mon.timing_stats(not lockstep, model.T)
+        row["timing"] = mon.timing_stats(not lockstep, model.T, duration_s=duration)
         if args.out:
             write_outputs(run, Path(args.out))
         if args.json:

@@ -42,10 +42,12 @@ from bsr_sim.runner import (
 
 from .procs import (
     CPUS_ENV,
+    RT_PRIO_ENV,
     CpuLatencyRequest,
     ProcessDiedError,
     ProcessGroup,
     loop_cpu_plan,
+    loop_rt_plan,
     single_thread_math_env,
 )
 from .spin import LeanSpinner
@@ -268,7 +270,8 @@ class _Monitor:
         return self._view("diag").slack
 
     def timing_stats(self, realtime: bool, period_s: float,
-                     settle_s: float = STEADY_AFTER_S) -> dict[str, Any]:
+                     settle_s: float = STEADY_AFTER_S,
+                     duration_s: float | None = None) -> dict[str, Any]:
         """Sim seconds per wall second; in real time also the latency from a measurement's
         stamp (camera image, IMU and ground truth share it) to the receipt of the thruster
         command carrying that stamp [ms], and the cycles whose command never came or came
@@ -278,8 +281,11 @@ class _Monitor:
         if no reference came). Before it the graph is starting and the robot is held at rest
         (``startup_cycles``, with ``startup_missed`` of them missed: the first command comes
         while DDS discovery among the processes is still settling, which stalls the first few
-        cycles). ``latency_ms`` / ``missed_cycles`` / ``missed_at_s`` (seconds after the
-        start) cover the run; ``steady`` the same from ``settle_s`` after its start.
+        cycles). With ``duration_s`` the run ends that long after the reference's start:
+        the measurements after it (the graph is being stopped, and the last of them go
+        unanswered) are not counted. ``latency_ms`` / ``missed_cycles`` / ``missed_at_s``
+        (seconds after the start) cover the run; ``steady`` the same from ``settle_s`` after
+        its start.
         """
         with self.lock:
             ks = sorted(self.gt_wall)
@@ -295,7 +301,10 @@ class _Monitor:
                 first = min(self.cmd_rx_ns) if self.cmd_rx_ns else ks[-1]
                 if self.ref_start_ns is not None:
                     first = max(first, self.ref_start_ns)
-                loop = [k for k in ks[:-1] if k >= first]
+                end = ks[-1]
+                if duration_s is not None and self.ref_start_ns is not None:
+                    end = min(end, self.ref_start_ns + int(duration_s * 1e9) + 1)
+                loop = [k for k in ks[:-1] if first <= k < end]
                 before = [k for k in ks[:-1] if k < first and self.cmd_rx_ns
                           and k >= min(self.cmd_rx_ns)]
                 steady = [k for k in loop if k >= first + settle_s * 1e9]
@@ -317,7 +326,7 @@ class _Monitor:
                 out["missed_at_s"] = [round((k - first) * 1e-9, 3) for k in loop
                                       if is_missed(k)]
                 out["cycles"] = len(loop)
-                out["startup_cycles"] = len(ks) - 1 - len(loop)
+                out["startup_cycles"] = len([k for k in ks if k < first])
                 out["startup_missed"] = stats(before)[1]  # from the first command on
                 lat_s, missed_s = stats(steady)
                 out["steady"] = {"after_s": settle_s, "latency_ms": lat_s,
@@ -464,10 +473,22 @@ def launch_sim(args: argparse.Namespace) -> int:
     env.update(single_thread_math_env())
     env["PYTHONUNBUFFERED"] = "1"
     # the loop's nodes on alternating CPUs (loop_cpu_plan); the others where they like
-    pins = loop_cpu_plan(["simulator", "localization", "controller", "thruster_driver"])
+    loop = ["simulator", "localization", "controller", "thruster_driver"]
+    pins = loop_cpu_plan(loop)
+    # real time: the loop's nodes under SCHED_FIFO, rising along the loop (loop_rt_plan;
+    # BSR_RT_PRIORITY=off leaves them to the default scheduler). Lockstep is paced by the
+    # loop itself and gains nothing from it; the observers keep the default scheduler.
+    try:
+        prios = {} if lockstep else loop_rt_plan(loop)
+    except ValueError as exc:
+        print(f"bsr-launch: {exc}", file=sys.stderr)
+        return 2
 
     def node_env(name: str) -> dict[str, str]:
-        return dict(env, **{CPUS_ENV: pins[name]}) if name in pins else env
+        extra = {CPUS_ENV: pins[name]} if name in pins else {}
+        if name in prios:
+            extra[RT_PRIO_ENV] = prios[name]
+        return dict(env, **extra) if extra else env
 
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="bsr-launch-"))
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -562,7 +583,7 @@ def launch_sim(args: argparse.Namespace) -> int:
         run = _run_result(mon, ref, model, args.controller, duration)
         row = metrics(run)
         row["camera_fix"] = mon.camera_fix_stats()
-        row["timing"] = mon.timing_stats(not lockstep, model.T)
+        row["timing"] = mon.timing_stats(not lockstep, model.T, duration_s=duration)
         if args.out:
             write_outputs(run, Path(args.out))
         if args.json:

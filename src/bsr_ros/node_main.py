@@ -10,8 +10,10 @@ line :func:`bsr_ros.procs.ProcessGroup.wait_ready` waits for) and spins until Ct
 SIGTERM / an external shutdown, or until a callback raises :class:`NodeExit`. The spin is
 :func:`bsr_ros.spin.spin` (one reused wait set); ``BSR_EXECUTOR=rclpy`` in the environment
 selects rclpy's ``SingleThreadedExecutor`` instead, for comparison. ``BSR_CPUS`` (e.g.
-``"0"`` or ``"0,1"``) pins the process to those CPUs before rclpy starts
-(:func:`bsr_ros.procs.loop_cpu_plan`; a bad value is reported and ignored).
+``"0"`` or ``"0,1"``) pins the process to those CPUs, and ``BSR_RT_PRIO`` (1-99) runs it
+under SCHED_FIFO at that priority, both before rclpy starts
+(:func:`bsr_ros.procs.loop_cpu_plan`, :func:`bsr_ros.procs.loop_rt_plan`; a value that
+cannot be applied is reported and ignored).
 
 Exit status: 0 after a shutdown request or ``NodeExit(0)``; 2 when the node cannot start
 (a :class:`bsr_model.config.ConfigError` or any other error while parsing the arguments or
@@ -29,7 +31,7 @@ from typing import Any
 
 from bsr_model.config import ConfigError
 
-from .procs import CPUS_ENV, EXIT_CONFIG, EXIT_FAILURE, ready_line
+from .procs import CPUS_ENV, EXIT_CONFIG, EXIT_FAILURE, RT_PRIO_ENV, ready_line
 from .spin import spin
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILURE", "NodeExit", "run"]
@@ -61,6 +63,32 @@ def _label(node_factory: Callable[..., Any], name: str | None) -> str:
             or getattr(node_factory, "__name__", None) or "node")
 
 
+def _apply_scheduling(label: str) -> None:
+    """Apply ``BSR_CPUS`` (CPU affinity) and ``BSR_RT_PRIO`` (SCHED_FIFO priority) to every
+    thread of this process, before rclpy starts its (and DDS's) threads so that they all
+    inherit them; a value that cannot be applied is reported on stderr and the node runs
+    without it."""
+    tids = [int(t) for t in os.listdir("/proc/self/task")]  # threads started on import (BLAS)
+    cpus = os.environ.get(CPUS_ENV, "").strip()
+    if cpus:
+        try:
+            mask = {int(c) for c in cpus.split(",")}
+            for tid in tids:
+                os.sched_setaffinity(tid, mask)
+        except (ValueError, OSError) as exc:
+            print(f"{label}: {CPUS_ENV}={cpus!r} not applied: {exc}", file=sys.stderr,
+                  flush=True)
+    prio = os.environ.get(RT_PRIO_ENV, "").strip()
+    if prio:
+        try:
+            param = os.sched_param(int(prio))
+            for tid in tids:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+        except (ValueError, OSError) as exc:  # EPERM without CAP_SYS_NICE / RLIMIT_RTPRIO
+            print(f"{label}: {RT_PRIO_ENV}={prio!r} (SCHED_FIFO) not applied: {exc}",
+                  file=sys.stderr, flush=True)
+
+
 def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
         name: str | None = None) -> None:
     """Run one node until shutdown, then exit the process (never returns).
@@ -79,16 +107,7 @@ def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
     from rclpy.executors import ExternalShutdownException
 
     label = _label(node_factory, name)
-    cpus = os.environ.get(CPUS_ENV, "").strip()
-    if cpus:  # before rclpy starts its (and DDS's) threads, so that they all inherit it
-        try:
-            mask = {int(c) for c in cpus.split(",")}
-            os.sched_setaffinity(0, mask)
-            for tid in os.listdir("/proc/self/task"):  # threads started on import (BLAS)
-                os.sched_setaffinity(int(tid), mask)
-        except (ValueError, OSError) as exc:
-            print(f"{label}: {CPUS_ENV}={cpus!r} not applied: {exc}", file=sys.stderr,
-                  flush=True)
+    _apply_scheduling(label)
     try:
         rclpy.init(args=args)
     except Exception as exc:  # rcl refuses the command line or a params file

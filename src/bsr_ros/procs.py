@@ -36,6 +36,7 @@ from typing import IO, Any
 
 __all__ = [
     "CPUS_ENV",
+    "RT_PRIO_ENV",
     "CPU_LATENCY_DEVICE",
     "CpuLatencyRequest",
     "DomainLease",
@@ -133,6 +134,52 @@ def loop_cpu_plan(names: Sequence[str], cpus: Iterable[int] | None = None) -> di
     if len(avail) >= len(names):
         return {n: str(avail[i]) for i, n in enumerate(names)}
     return {n: str(avail[i % 2]) for i, n in enumerate(names)}
+
+
+#: Environment variable: the SCHED_FIFO priority (1-99) of every thread of a node process
+#: (:func:`bsr_ros.node_main.run` applies it before rclpy starts its threads).
+RT_PRIO_ENV = "BSR_RT_PRIO"
+
+#: Environment variable: the lowest priority of :func:`loop_rt_plan` (default
+#: :data:`RT_PRIO_BASE`), or ``off`` for no real-time scheduling.
+RT_PRIO_BASE_ENV = "BSR_RT_PRIORITY"
+RT_PRIO_BASE = 10
+
+
+def loop_rt_plan(names: Sequence[str]) -> dict[str, str]:
+    """SCHED_FIFO priorities for the nodes of a real-time loop, in loop order:
+    ``{name: "priority"}`` for :data:`RT_PRIO_ENV`, rising along the loop.
+
+    Under the default time-sharing scheduler a stage of the loop waits whenever a CPU is
+    busy with an observer (the launcher's monitor, a recorder, a shell), with what another
+    node does after handing the loop on, or with a kernel worker. Under SCHED_FIFO each
+    loop node runs as soon as its message arrives and keeps the CPU until it waits again;
+    the later stages of the loop rank higher, so the sample in flight is finished before
+    the leftover work of an earlier stage (publishing to observers, preparing the next
+    frame) runs. The nodes wait for messages most of the time, so the rest of the machine
+    still gets the CPUs; the kernel's real-time throttling (``sched_rt_runtime_us``, 95 %
+    by default) keeps a node stuck in a loop from taking all of one. Measured here (2-core
+    x86_64, 60 s at 20 Hz): see ``bench/graph.py`` and the README.
+
+    The base priority is :data:`RT_PRIO_BASE_ENV` (default :data:`RT_PRIO_BASE`; ``off``
+    gives an empty plan: every node under the default scheduler).
+
+    Raises
+    ------
+    ValueError
+        The base is not an integer, or the plan would leave 1-99.
+    """
+    raw = os.environ.get(RT_PRIO_BASE_ENV, str(RT_PRIO_BASE)).strip()
+    if raw.lower() == "off":
+        return {}
+    try:
+        base = int(raw)
+    except ValueError:
+        raise ValueError(f"{RT_PRIO_BASE_ENV}={raw!r}: not an integer or 'off'") from None
+    if not 1 <= base <= 100 - len(names):
+        raise ValueError(f"{RT_PRIO_BASE_ENV}={base}: the priorities {base}.."
+                         f"{base + len(names) - 1} must lie in 1..99")
+    return {n: str(base + i) for i, n in enumerate(names)}
 
 
 #: Linux PM QoS device: while a process holds it open with a value written, no CPU enters
