@@ -84,7 +84,7 @@ def _apply_scheduling(label: str) -> None:
             param = os.sched_param(int(prio))
             for tid in tids:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, param)
-        except (ValueError, OSError) as exc:  # EPERM without CAP_SYS_NICE / RLIMIT_RTPRIO
+        except (ValueError, OSError, AttributeError) as exc:  # EPERM: no CAP_SYS_NICE, RTPRIO
             print(f"{label}: {RT_PRIO_ENV}={prio!r} (SCHED_FIFO) not applied: {exc}",
                   file=sys.stderr, flush=True)
 
