@@ -476,8 +476,10 @@ def launch_sim(args: argparse.Namespace) -> int:
     loop = ["simulator", "localization", "controller", "thruster_driver"]
     pins = loop_cpu_plan(loop)
     # real time: the loop's nodes under SCHED_FIFO, rising along the loop (loop_rt_plan;
-    # BSR_RT_PRIORITY=off leaves them to the default scheduler). Lockstep is paced by the
-    # loop itself and gains nothing from it; the observers keep the default scheduler.
+    # BSR_RT_PRIORITY=off leaves them to the default scheduler); the observers (monitor,
+    # trajectory publisher, recorder) keep the default scheduler. Not in lockstep: there the
+    # loop runs flat out, and an observer on the default scheduler then fell behind and lost
+    # messages (a recorder lost thruster commands), where time sharing lets it keep up
     try:
         prios = {} if lockstep else loop_rt_plan(loop)
     except ValueError as exc:

@@ -156,10 +156,13 @@ def loop_rt_plan(names: Sequence[str]) -> dict[str, str]:
     loop node runs as soon as its message arrives and keeps the CPU until it waits again;
     the later stages of the loop rank higher, so the sample in flight is finished before
     the leftover work of an earlier stage (publishing to observers, preparing the next
-    frame) runs. The nodes wait for messages most of the time, so the rest of the machine
-    still gets the CPUs; the kernel's real-time throttling (``sched_rt_runtime_us``, 95 %
-    by default) keeps a node stuck in a loop from taking all of one. Measured here (2-core
-    x86_64, 60 s at 20 Hz): see ``bench/graph.py`` and the README.
+    frame) runs. In real time the nodes wait for messages most of each cycle, so the rest of
+    the machine still gets the CPUs; the kernel's real-time throttling
+    (``sched_rt_runtime_us``, 95 % by default) keeps a node stuck in a loop from taking all
+    of one. Measured here (2-core x86_64, 20 Hz): p99 7.0-9.6 ms against 8.4-13.3 ms
+    without (six alternating 60 s runs each). For real time only: in lockstep the loop runs
+    flat out (12.1-13.0x against 7.9-11.4x in four alternating runs), and an observer on
+    the default scheduler then fell behind and lost messages.
 
     The base priority is :data:`RT_PRIO_BASE_ENV` (default :data:`RT_PRIO_BASE`; ``off``
     gives an empty plan: every node under the default scheduler).
