@@ -315,7 +315,8 @@ class LiveRun:
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
     """pool_line for 10 s in lockstep, recorded twice; recorder 'killed' gets SIGKILL once
-    the simulator has been stepping for 2 s of wall time (or reached 8 s of sim time)."""
+    the simulator has been stepping for 2 s of wall time and 20 states lie before the kill
+    test's allowance (or it reached 8 s of sim time)."""
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import JointState
@@ -359,10 +360,20 @@ def live_run(tmp_path_factory):
                 try:
                     gt = run.live["sim/ground_truth"]
 
-                    def time_to_kill() -> bool:  # 2 s of wall time stepping, or sim 8 s
+                    def time_to_kill() -> bool:
+                        # 2 s of wall time stepping, with at least 20 states older than the
+                        # test's allowance (1 s + the machine's worst stall in the last 2 s:
+                        # a stall just before the kill would otherwise leave too few); or
+                        # sim 8 s
                         moving = [(t, _stamp(m)) for t, m in gt if _stamp(m) > 0]
-                        return bool(moving) and (moving[-1][0] - moving[0][0] >= 2.0
-                                                 or moving[-1][1] >= 8_000_000_000)
+                        if not moving:
+                            return False
+                        if moving[-1][1] >= 8_000_000_000:
+                            return True
+                        now = time.monotonic()
+                        allow = 1.0 + watch.worst_in(now - 2.0, now)
+                        return (moving[-1][0] - moving[0][0] >= 2.0
+                                and sum(1 for t, _ in moving if t <= now - allow) >= 20)
 
                     client.wait_for(time_to_kill, timeout=120, what="2 s (wall) of stepping",
                                     check_procs=False)
