@@ -3,7 +3,9 @@
 1. Lockstep (sim time): simulated seconds per wall second of the stepping phase, the median of
    --lockstep-runs identical runs (their speed varies by about 15 % from run to run here).
 2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
-   share it) to the receipt of the thruster command carrying that stamp, median / p99 / max,
+   share it) to the receipt of the thruster command carrying that stamp (its reception by the
+   DDS reader of the launcher's monitor, whose DDS threads run one real-time priority above
+   the loop; also to the monitor's callback, an observer's thread), median / p99 / max,
    and missed cycles (a command that never came, or came after the next measurement) over the
    run: the --duration seconds of the reference, which the trajectory publisher starts 1 s
    after the controller's first answer; once for the whole run and once in steady state (from
@@ -63,9 +65,13 @@ def main() -> None:
         lat = part.get("latency_ms") or {}
         print(f"{'real time, ' + label + ':':<34}")
         print(f"{'  latency median [ms]':<34}{lat.get('median', float('nan')):>12.2f}"
-              f"  image stamp -> thrusters/command received")
+              f"  image stamp -> thrusters/command received (DDS)")
         print(f"{'  latency p99 [ms]':<34}{lat.get('p99', float('nan')):>12.2f}")
         print(f"{'  latency max [ms]':<34}{lat.get('max', float('nan')):>12.2f}")
+        cb = part.get("callback_latency_ms") or {}
+        if cb:
+            print(f"{'  to the callback, median / p99':<34}{cb['median']:>12.2f}  "
+                  f"{cb['p99']:.2f} ms: the same to the monitor's callback (an observer)")
         print(f"{'  missed cycles':<34}{part.get('missed_cycles', -1):>12d}  of "
               f"{part.get('cycles', 0)}")
     print(f"{'':<34}{'':>12}  cycles of the reference's run ({t.get('startup_cycles', 0)} "

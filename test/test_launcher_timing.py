@@ -18,6 +18,7 @@ def _monitor(gt: list[int], cmd: dict[int, int], ref_start: int) -> _Monitor:
     mon.lock = threading.RLock()
     mon.gt_wall = {k: (k - T0) * 1e-9 for k in gt}
     mon.cmd_rx_ns = dict(cmd)
+    mon.cmd_cb_ns = {k: v + 1_000_000 for k, v in cmd.items()}  # the callback 1 ms later
     mon.ref_start_ns = ref_start
     return mon
 
@@ -40,6 +41,8 @@ def test_cycles_count_from_the_reference_start_to_the_end_of_the_run() -> None:
     assert out["startup_cycles"] == 10 and out["startup_missed"] == 0
     lat = out["latency_ms"]
     assert lat["median"] == pytest.approx(5.0) and lat["max"] == pytest.approx(60.0)
+    cb = out["callback_latency_ms"]
+    assert cb["median"] == pytest.approx(6.0) and cb["max"] == pytest.approx(61.0)
     steady = out["steady"]  # from measurement 50 on
     assert steady["cycles"] == 41 and steady["missed_cycles"] == 0
     assert out["sim_per_wall"] == pytest.approx(1.0)

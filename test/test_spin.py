@@ -224,12 +224,12 @@ def test_loop_rt_plan_rises_along_the_loop_and_refuses_bad_bases(monkeypatch) ->
     monkeypatch.delenv("BSR_RT_PRIORITY", raising=False)
     assert loop_rt_plan(names) == {"simulator": "10", "localization": "11",
                                    "controller": "12", "thruster_driver": "13"}
-    monkeypatch.setenv("BSR_RT_PRIORITY", "96")
-    assert loop_rt_plan(names)["thruster_driver"] == "99"
+    monkeypatch.setenv("BSR_RT_PRIORITY", "95")  # 95..98, and 99 for the launcher's monitor
+    assert loop_rt_plan(names)["thruster_driver"] == "98"
     monkeypatch.setenv("BSR_RT_PRIORITY", "off")
     assert loop_rt_plan(names) == {}
-    monkeypatch.setenv("BSR_RT_PRIORITY", "97")
-    with pytest.raises(ValueError, match=r"97\.\.100 must lie in 1\.\.99"):
+    monkeypatch.setenv("BSR_RT_PRIORITY", "96")
+    with pytest.raises(ValueError, match=r"96\.\.100 \(the loop and the monitor's DDS"):
         loop_rt_plan(names)
     monkeypatch.setenv("BSR_RT_PRIORITY", "high")
     with pytest.raises(ValueError, match="BSR_RT_PRIORITY='high': not an integer"):

@@ -131,6 +131,9 @@ def test_realtime_launch_runs_the_reference_and_counts_its_cycles(ros_domain, tm
     t = row["timing"]
     assert 75 <= t["cycles"] <= 81, t  # 4 s at 20 Hz, both ends in
     assert t["latency_ms"] is not None and 0 <= t["missed_cycles"] <= t["cycles"]
+    # a command reaches the monitor's DDS reader before its callback runs
+    assert t["callback_latency_ms"]["median"] >= t["latency_ms"]["median"] > 0
+    assert "monitor: SCHED_FIFO" not in res.stderr or "not applied" in res.stderr
     assert all(0.0 <= s <= 4.05 for s in t["missed_at_s"]), t
     assert row["inside_pool"]
     for name in ("simulator", "localization", "controller", "thruster_driver"):

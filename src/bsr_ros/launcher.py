@@ -95,7 +95,7 @@ class _Monitor:
     """
 
     def __init__(self, namespace: str = "/bsr", command_timing: bool = True,
-                 nice: int = 0) -> None:
+                 nice: int = 0, dds_rt_prio: int | None = None) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -112,7 +112,9 @@ class _Monitor:
         self._raw_diag: list[bytes] = []
         self._decoded: dict[str, Any] = {}
         self.gt_wall: dict[int, float] = {}
-        self.cmd_rx_ns: dict[int, int] = {}
+        self.cmd_rx_ns: dict[int, int] = {}  # DDS reception in this process [ns, wall]
+        self.cmd_cb_ns: dict[int, int] = {}  # the callback on the monitor's thread [ns, wall]
+        self.dds_rt_note = ""  # why dds_rt_prio was not applied, if it was not
         self._stop = False
         self._setup_error: BaseException | None = None
         self._up = threading.Event()
@@ -120,14 +122,16 @@ class _Monitor:
         # that with ``nice`` > 0 (lockstep) it and the DDS threads it spawns yield the cores
         # to the loop's nodes: an observer's deliveries then fill idle time
         self._thread = threading.Thread(target=self._spin, args=(namespace, command_timing,
-                                                                 nice), daemon=True)
+                                                                 nice, dds_rt_prio),
+                                        daemon=True)
         self._thread.start()
         if not self._up.wait(60.0):
             raise TimeoutError("the launcher's monitor node did not come up within 60 s")
         if self._setup_error is not None:
             raise self._setup_error
 
-    def _setup(self, namespace: str, command_timing: bool, nice: int) -> None:
+    def _setup(self, namespace: str, command_timing: bool, nice: int,
+               dds_rt_prio: int | None) -> None:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
 
@@ -138,6 +142,15 @@ class _Monitor:
                 os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
             except OSError:
                 pass
+        if dds_rt_prio is not None:
+            # the DDS threads of this participant (started below, from this thread) inherit
+            # SCHED_FIFO: a command's reception is stamped as it lands, not when a CPU is free
+            # of the loop's nodes; this thread drops back to the default scheduler below
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(dds_rt_prio))
+            except (OSError, AttributeError) as exc:
+                self.dds_rt_note = f"SCHED_FIFO {dds_rt_prio} not applied: {exc}"
+                dds_rt_prio = None
         rclpy = self._rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
@@ -154,16 +167,19 @@ class _Monitor:
         n.create_subscription(t["fix"], "localization/camera_fix", self._on_fix,
                               deep, raw=True)
         self._spinner = LeanSpinner(n, sigint=False)
+        if dds_rt_prio is not None:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
     @staticmethod
     def _ns(stamp: Any) -> int:
         return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
-    def _spin(self, namespace: str, command_timing: bool, nice: int) -> None:
+    def _spin(self, namespace: str, command_timing: bool, nice: int,
+              dds_rt_prio: int | None) -> None:
         from rclpy.executors import ExternalShutdownException
 
         try:
-            self._setup(namespace, command_timing, nice)
+            self._setup(namespace, command_timing, nice, dds_rt_prio)
         except BaseException as exc:  # noqa: BLE001 - re-raised by __init__
             self._setup_error = exc
             self._up.set()
@@ -191,12 +207,16 @@ class _Monitor:
             self.gt_wall.setdefault(k, now)
             self._decoded.pop("gt", None)
 
-    def _on_cmd(self, raw: bytes) -> None:
+    def _on_cmd(self, raw: bytes, info: Any) -> None:
         now = time.time_ns()
         k = _stamp_of_cdr(raw)
         if k is not None:
+            # reception by this process's DDS reader (system clock, like the stamps); the
+            # callback's own time where the middleware gives none
+            rx = info.get("received_timestamp") if hasattr(info, "get") else None
             with self.lock:
-                self.cmd_rx_ns.setdefault(k, now)
+                self.cmd_rx_ns.setdefault(k, int(rx) if rx else now)
+                self.cmd_cb_ns.setdefault(k, now)
 
     def _on_fix(self, raw: bytes) -> None:
         k = self._key(raw, "fix")
@@ -274,8 +294,10 @@ class _Monitor:
                      duration_s: float | None = None) -> dict[str, Any]:
         """Sim seconds per wall second; in real time also the latency from a measurement's
         stamp (camera image, IMU and ground truth share it) to the receipt of the thruster
-        command carrying that stamp [ms], and the cycles whose command never came or came
-        after the next measurement (missed).
+        command carrying that stamp [ms] (its reception by this process's DDS reader), and
+        the cycles whose command never came or came after the next measurement (missed);
+        ``callback_latency_ms`` is the same to the monitor's callback (an observer's thread
+        on the default scheduler: what it adds is not the loop's).
 
         Cycles count from the reference's start on, the run proper (from the first command
         if no reference came). Before it the graph is starting and the robot is held at rest
@@ -322,6 +344,11 @@ class _Monitor:
                     return summary, int(missed)
 
                 out["latency_ms"], out["missed_cycles"] = stats(loop)
+                cb = np.array([(self.cmd_cb_ns[k] - k) * 1e-6 for k in loop
+                               if k in self.cmd_cb_ns])
+                out["callback_latency_ms"] = ({"median": float(np.median(cb)),
+                                               "p99": float(np.percentile(cb, 99)),
+                                               "max": float(cb.max())} if cb.size else None)
                 # when they were, in seconds after the start
                 out["missed_at_s"] = [round((k - first) * 1e-9, 3) for k in loop
                                       if is_missed(k)]
@@ -506,7 +533,12 @@ def launch_sim(args: argparse.Namespace) -> int:
     overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n in nodes}))
     # lockstep: the monitor (an observer) runs niced; in real time it times the commands'
     # arrival, which must not wait for a core
-    mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE)
+    # real time: the monitor's DDS threads one priority above the loop (it times the
+    # commands' arrival); its own thread stays on the default scheduler
+    mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE,
+                   dds_rt_prio=(max(int(v) for v in prios.values()) + 1) if prios else None)
+    if mon.dds_rt_note:
+        print(f"bsr-launch: monitor: {mon.dds_rt_note}", file=sys.stderr)
     group = ProcessGroup(log_dir, env=env)
     failed: str | None = None
     # real time: keep the CPUs out of deep idle states while the loop runs (CpuLatencyRequest;

@@ -170,7 +170,8 @@ def loop_rt_plan(names: Sequence[str]) -> dict[str, str]:
     Raises
     ------
     ValueError
-        The base is not an integer, or the plan would leave 1-99.
+        The base is not an integer, or the plan, with one priority above it for the
+        launcher's monitor, would leave 1-99.
     """
     raw = os.environ.get(RT_PRIO_BASE_ENV, str(RT_PRIO_BASE)).strip()
     if raw.lower() == "off":
@@ -179,9 +180,10 @@ def loop_rt_plan(names: Sequence[str]) -> dict[str, str]:
         base = int(raw)
     except ValueError:
         raise ValueError(f"{RT_PRIO_BASE_ENV}={raw!r}: not an integer or 'off'") from None
-    if not 1 <= base <= 100 - len(names):
+    if not 1 <= base <= 99 - len(names):  # and one above the loop for the launcher's monitor
         raise ValueError(f"{RT_PRIO_BASE_ENV}={base}: the priorities {base}.."
-                         f"{base + len(names) - 1} must lie in 1..99")
+                         f"{base + len(names)} (the loop and the monitor's DDS threads) must "
+                         f"lie in 1..99")
     return {n: str(base + i) for i, n in enumerate(names)}
 
 
