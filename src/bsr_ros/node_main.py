@@ -10,8 +10,8 @@ line :func:`bsr_ros.procs.ProcessGroup.wait_ready` waits for) and spins until Ct
 SIGTERM / an external shutdown, or until a callback raises :class:`NodeExit`. The spin is
 :func:`bsr_ros.spin.spin` (one reused wait set); ``BSR_EXECUTOR=rclpy`` in the environment
 selects rclpy's ``SingleThreadedExecutor`` instead, for comparison. ``BSR_CPUS`` (e.g.
-``"0"`` or ``"0,1"``) pins the process to those CPUs, and ``BSR_RT_PRIO`` (1-99) runs it
-under SCHED_FIFO at that priority, both before rclpy starts
+``"0"`` or ``"0,1"``) pins the process to those CPUs before rclpy starts, and
+``BSR_RT_PRIO`` (1-99) runs it under SCHED_FIFO at that priority once the node is built
 (:func:`bsr_ros.procs.loop_cpu_plan`, :func:`bsr_ros.procs.loop_rt_plan`; a value that
 cannot be applied is reported and ignored).
 
@@ -63,26 +63,38 @@ def _label(node_factory: Callable[..., Any], name: str | None) -> str:
             or getattr(node_factory, "__name__", None) or "node")
 
 
-def _apply_scheduling(label: str) -> None:
-    """Apply ``BSR_CPUS`` (CPU affinity) and ``BSR_RT_PRIO`` (SCHED_FIFO priority) to every
-    thread of this process, before rclpy starts its (and DDS's) threads so that they all
-    inherit them; a value that cannot be applied is reported on stderr and the node runs
-    without it."""
-    tids = [int(t) for t in os.listdir("/proc/self/task")]  # threads started on import (BLAS)
+def _threads() -> list[int]:
+    return [int(t) for t in os.listdir("/proc/self/task")]
+
+
+def _apply_cpus(label: str) -> None:
+    """Apply ``BSR_CPUS`` (CPU affinity) to every thread of this process, before rclpy starts
+    its (and DDS's) threads so that they all inherit it; a value that cannot be applied is
+    reported on stderr and the node runs without it."""
     cpus = os.environ.get(CPUS_ENV, "").strip()
     if cpus:
         try:
             mask = {int(c) for c in cpus.split(",")}
-            for tid in tids:
+            for tid in _threads():  # with the threads started on import (BLAS)
                 os.sched_setaffinity(tid, mask)
-        except (ValueError, OSError) as exc:
+        except (ValueError, OSError, AttributeError) as exc:
             print(f"{label}: {CPUS_ENV}={cpus!r} not applied: {exc}", file=sys.stderr,
                   flush=True)
+
+
+def _apply_rt_priority(label: str) -> None:
+    """Apply ``BSR_RT_PRIO`` (SCHED_FIFO priority) to every thread of this process, once the
+    node is built: start-up (DDS participant, discovery, the node's own set-up) runs under
+    the default scheduler, where processes starting side by side on one CPU share it (one
+    real-time start of the whole graph had a node make no progress for 60 s when it was set
+    before rclpy started). Threads started later inherit it from the thread that starts
+    them. A value that cannot be applied is reported on stderr and the node runs without it.
+    """
     prio = os.environ.get(RT_PRIO_ENV, "").strip()
     if prio:
         try:
             param = os.sched_param(int(prio))
-            for tid in tids:
+            for tid in _threads():
                 os.sched_setscheduler(tid, os.SCHED_FIFO, param)
         except (ValueError, OSError, AttributeError) as exc:  # EPERM: no CAP_SYS_NICE, RTPRIO
             print(f"{label}: {RT_PRIO_ENV}={prio!r} (SCHED_FIFO) not applied: {exc}",
@@ -107,7 +119,7 @@ def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
     from rclpy.executors import ExternalShutdownException
 
     label = _label(node_factory, name)
-    _apply_scheduling(label)
+    _apply_cpus(label)
     try:
         rclpy.init(args=args)
     except Exception as exc:  # rcl refuses the command line or a params file
@@ -129,6 +141,7 @@ def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
             code = EXIT_CONFIG
             return
         label = node.get_name()
+        _apply_rt_priority(label)
         print(ready_line(label), flush=True)
         try:
             if os.environ.get("BSR_EXECUTOR", "lean") == "rclpy":

@@ -137,7 +137,7 @@ def loop_cpu_plan(names: Sequence[str], cpus: Iterable[int] | None = None) -> di
 
 
 #: Environment variable: the SCHED_FIFO priority (1-99) of every thread of a node process
-#: (:func:`bsr_ros.node_main.run` applies it before rclpy starts its threads).
+#: (:func:`bsr_ros.node_main.run` applies it once the node is built).
 RT_PRIO_ENV = "BSR_RT_PRIO"
 
 #: Environment variable: the lowest priority of :func:`loop_rt_plan` (default
