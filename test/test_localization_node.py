@@ -246,6 +246,11 @@ def test_lockstep_odometry_equals_the_filter_fed_in_contract_order(ros_domain, n
             else:
                 if k > 0 and model == "dynamic":
                     pub_w.publish(w)
+                    if k == 1:
+                        # the first wrench: until one has come the node runs with zero input
+                        # (no driver known), so a frame that overtook it (seen under load)
+                        # would be fused without it; let it land first
+                        client.spin_for(1.0)
                 pub_imu.publish(imu)
             pub_img.publish(_image(k, gray))
             client.wait_for(lambda m=k + 1: len(odoms) >= m, timeout=10,

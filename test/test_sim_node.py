@@ -108,6 +108,10 @@ def test_lockstep_ground_truth_equals_offline_run(ros_domain, node_procs, tmp_pa
         client.wait_for(lambda: any(d.status[0].message == "finished" for d in diags),
                         timeout=60.0, what="the final 'finished' diagnostic",
                         check_procs=False)
+        # the last ground truth was published before that diagnostic, but on another topic:
+        # this client may take the two in either order
+        client.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == n * T_NS for m in gts),
+                        timeout=10.0, what="the last ground truth", check_procs=False)
         assert proc.wait(timeout=10.0) == 0
     assert "simulator: finished" in proc.output()
 
