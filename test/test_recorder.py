@@ -314,9 +314,9 @@ class LiveRun:
 
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
-    """pool_line for 10 s in lockstep, recorded twice; recorder 'killed' gets SIGKILL once
-    the simulator has been stepping for 2 s of wall time and 20 states lie before the kill
-    test's allowance (or it reached 8 s of sim time)."""
+    """pool_line for 30 s in lockstep, recorded twice; recorder 'killed' gets SIGKILL once
+    20 states lie before the kill test's allowance and the simulator has been stepping for
+    2 s of wall time or reached 24 s of sim time (at the latest at 28 s, before the end)."""
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import JointState
@@ -354,7 +354,7 @@ def live_run(tmp_path_factory):
                 out = open(tmp / "launcher.out", "w")  # noqa: SIM115
                 launcher = subprocess.Popen(
                     [sys.executable, "-c", LAUNCH_SHIM, "4", "sim", "--trajectory",
-                     "pool_line", "--duration", "10", "--json", "--config", str(_config(tmp)),
+                     "pool_line", "--duration", "30", "--json", "--config", str(_config(tmp)),
                      "--log-dir", str(tmp / "launch")], env=env, cwd=REPO, stdout=out,
                     stderr=subprocess.STDOUT)
                 try:
@@ -368,12 +368,13 @@ def live_run(tmp_path_factory):
                         moving = [(t, _stamp(m)) for t, m in gt if _stamp(m) > 0]
                         if not moving:
                             return False
-                        if moving[-1][1] >= 8_000_000_000:
+                        if moving[-1][1] >= 28_000_000_000:  # before the run ends, anyway
                             return True
                         now = time.monotonic()
                         allow = 1.0 + watch.worst_in(now - 2.0, now)
-                        return (moving[-1][0] - moving[0][0] >= 2.0
-                                and sum(1 for t, _ in moving if t <= now - allow) >= 20)
+                        enough = sum(1 for t, _ in moving if t <= now - allow) >= 20
+                        return enough and (moving[-1][0] - moving[0][0] >= 2.0
+                                           or moving[-1][1] >= 24_000_000_000)
 
                     client.wait_for(time_to_kill, timeout=120, what="2 s (wall) of stepping",
                                     check_procs=False)
@@ -430,8 +431,8 @@ def test_rosbags_reads_every_topic_with_the_counts(live_run):
     for topic in ("sim/ground_truth", "cmd/wrench", "thrusters/command"):
         got = stamps[f"{NS}/{topic}"] - {0}
         assert got == {_stamp(m) for _, m in live_run.live[topic]} - {0}, topic
-    # 10 s at T = 0.05 after a 1 s start delay: states 0 .. 11 s
-    assert len(stamps[f"{NS}/sim/ground_truth"] - {0}) == 220
+    # 30 s at T = 0.05 after a 1 s start delay: states 0 .. 31 s
+    assert len(stamps[f"{NS}/sim/ground_truth"] - {0}) == 620
     assert "wrote" in live_run.recorder_log and "0 dropped" in live_run.recorder_log
 
 
@@ -469,7 +470,7 @@ def test_log_times_follow_the_sim_clock_and_publish_times_the_wall(live_run):
     rec = read_recording(live_run.full)
     log = np.array([m.log_time_ns for m in rec.messages])
     assert np.all(np.diff(log) >= 0)  # file order is receipt order on a monotonic clock
-    assert log.max() <= 11_000_000_000 + 1_000_000_000  # sim time, not epoch time
+    assert log.max() <= 31_000_000_000 + 1_000_000_000  # sim time (31 s), not epoch time
     pub = np.array([m.publish_time_ns for m in rec.messages])
     meta_wall = int(rec.metadata["bsr_run"]["started_wall_ns"])
     assert np.all(pub > meta_wall - 60_000_000_000) and np.all(pub < time.time_ns())
