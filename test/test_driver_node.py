@@ -238,10 +238,14 @@ def test_serial_backend_drives_the_emulated_mcu_and_keeps_it_fed(ros_domain, nod
                     pub.publish(_wrench(1 + attempt, fu, fr))
                     client.spin_for(0.05)
                     assert emu.wait_for(lambda e: e.pulses_us == want, timeout=5), emu.pulses_us
+                    # from here the driver has the wrench (its delivery to the driver, which
+                    # starts the driver's timeout, is not the driver's to answer for)
+                    t_had = time.monotonic()
                     # one wrench, then silence: the driver repeats it past the firmware's
                     # 150 ms watchdog until its own 1 s timeout, then sends neutral, disarmed
                     assert emu.wait_for(lambda e: e.pulses_us == (1500,) * 4, timeout=5)
-                    held = time.monotonic() - t_sent
+                    held = time.monotonic() - t_had
+                    delivered = t_had - t_sent
                     client.spin_for(0.3)
                     t_end = time.monotonic()
                     frames = [t for t, _ in list(emu.accepted)[n0:]]
@@ -249,7 +253,8 @@ def test_serial_backend_drives_the_emulated_mcu_and_keeps_it_fed(ros_domain, nod
                               default=0.0)
                     trips = emu.watchdog_trips - trips0
                     stall = watch.spoiled(t_sent, t_end)
-                    print(f"serial: command held {held:.3f} s (driver timeout 1.0 s), "
+                    print(f"serial: command delivered after {delivered:.3f} s, then held "
+                          f"{held:.3f} s (driver timeout 1.0 s), "
                           f"{len(frames)} frames, longest gap {gap * 1e3:.0f} ms, watchdog "
                           f"trips {trips}, machine stall {stall * 1e3:.0f} ms")
                     assert 0.9 <= held <= 1.3
