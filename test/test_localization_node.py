@@ -14,6 +14,7 @@ from __future__ import annotations
 import array
 import math
 import subprocess
+from typing import Any
 
 import numpy as np
 import pytest
@@ -103,6 +104,16 @@ def _wrap(a: float) -> float:
     return math.remainder(a, 2 * math.pi)
 
 
+def _camera_publishers(client: Any) -> tuple[Any, Any, Any]:
+    """Image, camera_info and IMU publishers of ``client``, each matched with the node."""
+    pubs = (client.publisher("camera/image_raw", Image, qos=sensor_qos(2)),
+            client.publisher("camera/camera_info", CameraInfo, qos=sensor_qos()),
+            client.publisher("imu/data", Imu, qos=sensor_qos()))
+    for pub in pubs:
+        client.wait_for_subscribers(pub)
+    return pubs
+
+
 def test_fixes_and_odometry_follow_a_rendered_pose_sequence(ros_domain, node_procs):
     node_procs.start_node("localization", "bsr_localization.localization_node")
     node_procs.wait_ready("localization", timeout=30)
@@ -112,11 +123,7 @@ def test_fixes_and_odometry_follow_a_rendered_pose_sequence(ros_domain, node_pro
     with RosTestClient(ros_domain, procs=node_procs) as client:
         odoms = client.subscribe("odom", Odometry)
         fixes = client.subscribe("localization/camera_fix", PoseWithCovarianceStamped)
-        pub_img = client.publisher("camera/image_raw", Image, qos=sensor_qos(2))
-        pub_info = client.publisher("camera/camera_info", CameraInfo, qos=sensor_qos())
-        pub_imu = client.publisher("imu/data", Imu, qos=sensor_qos())
-        for pub in (pub_img, pub_info, pub_imu):
-            client.wait_for_subscribers(pub)
+        pub_img, pub_info, pub_imu = _camera_publishers(client)
         client.wait_for_publishers("odom")
         info = _camera_info(cam)
 
@@ -291,11 +298,7 @@ def test_new_intrinsics_on_camera_info_are_used_from_the_next_image(ros_domain, 
     assert math.hypot(wrong.x - _pose(3)[0], wrong.y - _pose(3)[1]) > 0.1
     with RosTestClient(ros_domain, procs=node_procs) as client:
         fixes = client.subscribe("localization/camera_fix", PoseWithCovarianceStamped)
-        pub_img = client.publisher("camera/image_raw", Image, qos=sensor_qos(2))
-        pub_info = client.publisher("camera/camera_info", CameraInfo, qos=sensor_qos())
-        pub_imu = client.publisher("imu/data", Imu, qos=sensor_qos())
-        for pub in (pub_img, pub_info, pub_imu):
-            client.wait_for_subscribers(pub)
+        pub_img, pub_info, pub_imu = _camera_publishers(client)
         info = _camera_info(other)
         for k in range(6):
             info.header.stamp = _stamp(k)

@@ -334,21 +334,18 @@ class _Monitor:
                 def is_missed(k: int) -> bool:  # no command, or after the next measurement
                     return k not in self.cmd_rx_ns or self.cmd_rx_ns[k] - k > period_s * 1e9
 
+                def latency(cycles: list[int], at: dict[int, int]) -> dict[str, float] | None:
+                    lat = np.array([(at[k] - k) * 1e-6 for k in cycles if k in at])
+                    return ({"median": float(np.median(lat)),
+                             "p99": float(np.percentile(lat, 99)),
+                             "max": float(lat.max())} if lat.size else None)
+
                 def stats(cycles: list[int]) -> tuple[dict[str, float] | None, int]:
-                    lat = np.array([(self.cmd_rx_ns[k] - k) * 1e-6 for k in cycles
-                                    if k in self.cmd_rx_ns])
-                    missed = sum(1 for k in cycles if is_missed(k))
-                    summary = ({"median": float(np.median(lat)),
-                                "p99": float(np.percentile(lat, 99)),
-                                "max": float(lat.max())} if lat.size else None)
-                    return summary, int(missed)
+                    return (latency(cycles, self.cmd_rx_ns),
+                            sum(1 for k in cycles if is_missed(k)))
 
                 out["latency_ms"], out["missed_cycles"] = stats(loop)
-                cb = np.array([(self.cmd_cb_ns[k] - k) * 1e-6 for k in loop
-                               if k in self.cmd_cb_ns])
-                out["callback_latency_ms"] = ({"median": float(np.median(cb)),
-                                               "p99": float(np.percentile(cb, 99)),
-                                               "max": float(cb.max())} if cb.size else None)
+                out["callback_latency_ms"] = latency(loop, self.cmd_cb_ns)
                 # when they were, in seconds after the start
                 out["missed_at_s"] = [round((k - first) * 1e-9, 3) for k in loop
                                       if is_missed(k)]
@@ -532,9 +529,8 @@ def launch_sim(args: argparse.Namespace) -> int:
         nodes.append("recorder")
     overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n in nodes}))
     # lockstep: the monitor (an observer) runs niced; in real time it times the commands'
-    # arrival, which must not wait for a core
-    # real time: the monitor's DDS threads one priority above the loop (it times the
-    # commands' arrival); its own thread stays on the default scheduler
+    # arrival, which must not wait for a core: its DDS threads run one priority above the
+    # loop, its own thread on the default scheduler
     mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE,
                    dds_rt_prio=(max(int(v) for v in prios.values()) + 1) if prios else None)
     if mon.dds_rt_note:
