@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -139,6 +140,15 @@ def test_realtime_launch_runs_the_reference_and_counts_its_cycles(ros_domain, tm
     for name in ("simulator", "localization", "controller", "thruster_driver"):
         log = (logs / f"{name}.log").read_text()
         assert "crashed" not in log, log[-1000:]
+    # the reference starts DISCOVERY_SETTLE_S after the controller's first answer (the
+    # config's 1 s is shorter): published at that answer, it says its start time
+    from bsr_ros.launcher import DISCOVERY_SETTLE_S
+
+    pub = re.search(r"\[(\d+\.\d+)\] \[bsr\.trajectory_publisher\]: published .* start at "
+                    r"(\d+\.\d+) s", (logs / "trajectory_publisher.log").read_text())
+    assert pub, (logs / "trajectory_publisher.log").read_text()[-1000:]
+    ahead = float(pub.group(2)) - float(pub.group(1))
+    assert DISCOVERY_SETTLE_S - 0.5 <= ahead <= DISCOVERY_SETTLE_S + 0.01, ahead
 
 
 # ----------------------------------------------------------------------------- realtime

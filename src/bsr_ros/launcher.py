@@ -75,6 +75,15 @@ MONITOR_NICE = 10
 #: Real-time latency statistics "steady" start this long after the reference starts [s].
 STEADY_AFTER_S = 2.0
 
+#: Real time: the reference starts at least this long after the controller's first answer
+#: [s] (``trajectory.start_delay_s`` when that is shorter). Fast DDS matches the pairs of
+#: processes that its initial announcements missed only at their first periodic one, 3 s
+#: after each participant's creation, and a writer then waits up to a third of a second for
+#: the new reader's shared-memory port (its health check) while holding the writer's lock:
+#: a publish in the loop blocks that long. All the loop's participants exist before the
+#: controller's first answer, so with this delay their matching is over before the run.
+DISCOVERY_SETTLE_S = 4.0
+
 
 def _stamp_of_cdr(raw: bytes) -> int | None:
     """``header.stamp`` [ns] of a serialized message whose first field is a
@@ -467,6 +476,8 @@ def launch_sim(args: argparse.Namespace) -> int:
     delay = float(traj_flat.get("trajectory.start_delay_s", 1.0))
     duration = args.duration if args.duration is not None else ref.duration
     lockstep = not args.realtime
+    if not lockstep:
+        delay = max(delay, DISCOVERY_SETTLE_S)
     shared: dict[str, Any] = {"use_sim_time": lockstep}
     if args.drag:
         shared["model.drag"] = args.drag
@@ -484,7 +495,8 @@ def launch_sim(args: argparse.Namespace) -> int:
                                  # real time: started first, it starts the reference once
                                  # the controller answers (lockstep: at sim time 0 + delay)
                                  "trajectory.start_on": ("startup" if lockstep
-                                                         else "controller_ready")},
+                                                         else "controller_ready"),
+                                 "trajectory.start_delay_s": float(delay)},
         "controller": {"controller.type": args.controller, "mpc.pool_walls": bool(ref.in_pool)},
         "localization": {},
         "thruster_driver": {},
@@ -575,8 +587,12 @@ def launch_sim(args: argparse.Namespace) -> int:
             group.start_node(name, module, params_files=[cfg, overrides], env=node_env(name))
         for name, _ in order[:-1]:
             group.wait_ready(name, timeout=60.0)
-        wanted = ("cmd/wrench", "localization/camera_fix", "reference/trajectory")
-        mon.wait_for_publishers(wanted if lockstep else wanted[:2], timeout=30.0)
+        # lockstep: the simulator is not started yet; real time: the monitor must also have
+        # matched the loop's ends, or the run's first cycles go uncounted
+        wanted = (("cmd/wrench", "localization/camera_fix", "reference/trajectory")
+                  if lockstep else ("cmd/wrench", "localization/camera_fix",
+                                    "sim/ground_truth", "thrusters/command"))
+        mon.wait_for_publishers(wanted, timeout=30.0)
         if lockstep:
             name, module = order[-1]
             group.start_node(name, module, params_files=[cfg, overrides], env=node_env(name))
