@@ -91,6 +91,8 @@
       start_republish_s: 0.5
       # lockstep: do not start stepping before sim/ground_truth has this many subscribers (a launcher's monitor, a recorder), so they miss nothing (default 0; range [0, 100])
       start_observers: 0
+      # lockstep: do not start stepping before this long (wall clock) after the node started, so that the graph's DDS discovery is over (Fast DDS matches the pairs its first announcements missed 3 s after a participant's creation, and a publish can then block for up to 0.33 s) [s] (default 0.0; range [0.0, 600.0])
+      start_settle_s: 0.0
       # sim time after which the node publishes a final diagnostic and exits 0 [s]; 0 runs until stopped (default 0.0; range [0.0, 10000000.0])
       duration_s: 0.0
       # realtime: a thruster command older than this (steady clock) is replaced by zero thrust [s] (default 0.25; range [0.001, 3600.0])

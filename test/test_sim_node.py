@@ -9,6 +9,7 @@ key named in one line on stderr.
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 import time
@@ -367,3 +368,36 @@ def test_lockstep_fails_when_nobody_answers_at_start(ros_domain, node_procs, tmp
     proc = start_sim(node_procs, tmp_path, {"start_timeout_s": 0.5, "start_republish_s": 0.1})
     assert proc.wait(timeout=30.0) == 1
     assert "no thruster command answered the first measurements" in proc.output()
+
+
+def test_lockstep_first_step_waits_for_the_settle_time(ros_domain, node_procs, tmp_path):
+    """With ``sim.start_settle_s`` the answers to the republished t_0 measurements do not
+    start the run before that long after the node's start; the first answer after it does."""
+    settle = 2.5
+    proc = start_sim(node_procs, tmp_path, {"start_settle_s": settle, "start_republish_s": 0.1,
+                                            "duration_s": 0.25, "lockstep_timeout_s": 20.0})
+    ready = time.monotonic()  # the node printed its ready line after its start
+    with RosTestClient(ros_domain, procs=node_procs) as client:
+        pub = client.publisher("thrusters/command", JointState)
+        answered_t0: list[float] = []
+
+        def answer(imu: Imu) -> None:
+            stamp = stamp_to_ns(imu.header.stamp)
+            if stamp == 0:
+                answered_t0.append(time.monotonic())
+            pub.publish(command(stamp, thrusts_for(stamp // T_NS)))
+
+        client.subscribe("imu/data", Imu, callback=answer)
+        first_step: list[float] = []
+        gts = client.subscribe("sim/ground_truth", Odometry, callback=lambda m: (
+            first_step.append(time.monotonic()) if stamp_to_ns(m.header.stamp) == T_NS
+            else None))
+        # answering (spinning) until the last of the five steps
+        client.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == 5 * T_NS for m in gts),
+                        timeout=30.0, what="the last step's ground truth", check_procs=False)
+        assert proc.wait(timeout=20.0) == 0
+    # t_0 was answered well before the settle time was over, and the step waited for it
+    assert answered_t0 and answered_t0[0] < ready + settle - 1.0, (answered_t0[:3], ready)
+    assert first_step[0] >= ready + settle - 0.05, first_step[0] - ready
+    waited = float(re.search(r"first command after ([\d.]+) s", proc.output()).group(1))
+    assert settle <= waited <= settle + 1.0, waited

@@ -75,13 +75,15 @@ MONITOR_NICE = 10
 #: Real-time latency statistics "steady" start this long after the reference starts [s].
 STEADY_AFTER_S = 2.0
 
-#: Real time: the reference starts at least this long after the controller's first answer
-#: [s] (``trajectory.start_delay_s`` when that is shorter). Fast DDS matches the pairs of
-#: processes that its initial announcements missed only at their first periodic one, 3 s
-#: after each participant's creation, and a writer then waits up to a third of a second for
-#: the new reader's shared-memory port (its health check) while holding the writer's lock:
-#: a publish in the loop blocks that long. All the loop's participants exist before the
-#: controller's first answer, so with this delay their matching is over before the run.
+#: How long the graph's DDS discovery is given before the run proper [s]. Fast DDS matches
+#: the pairs of processes that its initial announcements missed only at their first periodic
+#: one, 3 s after each participant's creation, and a writer then waits up to a third of a
+#: second for the new reader's shared-memory port (its health check) while holding the
+#: writer's lock: a publish in the loop blocks that long. Real time: the reference starts at
+#: least this long after the controller's first answer (``trajectory.start_delay_s`` when
+#: that is shorter); every loop participant exists before that answer. Lockstep: the
+#: simulator, started last, takes its first step no earlier than this after its start
+#: (``sim.start_settle_s``).
 DISCOVERY_SETTLE_S = 4.0
 
 
@@ -301,7 +303,8 @@ class _Monitor:
     def timing_stats(self, realtime: bool, period_s: float,
                      settle_s: float = STEADY_AFTER_S,
                      duration_s: float | None = None) -> dict[str, Any]:
-        """Sim seconds per wall second; in real time also the latency from a measurement's
+        """Sim seconds per wall second (lockstep: from the first step's ground truth to the
+        last; real time: over the run); in real time also the latency from a measurement's
         stamp (camera image, IMU and ground truth share it) to the receipt of the thruster
         command carrying that stamp [ms] (its reception by this process's DDS reader), and
         the cycles whose command never came or came after the next measurement (missed);
@@ -321,7 +324,7 @@ class _Monitor:
         with self.lock:
             ks = sorted(self.gt_wall)
             out: dict[str, Any] = {"sim_per_wall": None}
-            span = ks
+            span = ks[1:] or ks  # lockstep: from the first step (t_0 waited at the start)
             if realtime and self.ref_start_ns is not None:  # the run, not the start's bursts
                 span = [k for k in ks if k >= self.ref_start_ns] or ks
             if len(span) >= 2:
@@ -484,6 +487,7 @@ def launch_sim(args: argparse.Namespace) -> int:
     per_node: dict[str, dict[str, Any]] = {
         "simulator": {"sim.mode": "lockstep" if lockstep else "realtime",
                       "sim.start_observers": (2 if args.record else 1) if lockstep else 0,
+                      "sim.start_settle_s": DISCOVERY_SETTLE_S if lockstep else 0.0,
                       "sim.seed": int(args.seed),
                       # lockstep: sim time is the reference's time base, so the simulator
                       # knows when to stop; real time: the launcher stops the run once the

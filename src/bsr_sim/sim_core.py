@@ -144,6 +144,11 @@ SIM_NODE_PARAMS: tuple[Param, ...] = (
     Param("sim.start_observers", 0, "lockstep: do not start stepping before sim/ground_truth "
           "has this many subscribers (a launcher's monitor, a recorder), so they miss nothing",
           kind="int", lo=0, hi=100),
+    Param("sim.start_settle_s", 0.0, "lockstep: do not start stepping before this long "
+          "(wall clock) after the node started, so that the graph's DDS discovery is over "
+          "(Fast DDS matches the pairs its first announcements missed 3 s after a "
+          "participant's creation, and a publish can then block for up to 0.33 s) [s]",
+          lo=0.0, hi=600.0),
     Param("sim.duration_s", 0.0, "sim time after which the node publishes a final diagnostic "
           "and exits 0 [s]; 0 runs until stopped", lo=0.0, hi=1e7),
     Param("sim.command_timeout_s", 0.25, "realtime: a thruster command older than this "
@@ -162,6 +167,7 @@ _NODE_KEYS = {
     "sim.start_timeout_s": "start_timeout_s",
     "sim.start_republish_s": "start_republish_s",
     "sim.start_observers": "start_observers",
+    "sim.start_settle_s": "start_settle_s",
     "sim.duration_s": "duration_s",
     "sim.command_timeout_s": "command_timeout_s",
     "sim.diagnostics_period_s": "diagnostics_period_s",
@@ -281,6 +287,8 @@ class SimNodeSettings:
         Wall period of republishing the t_0 measurements while waiting at start [s].
     start_observers : int
         Subscribers of ``sim/ground_truth`` needed before the first step.
+    start_settle_s : float
+        Wall time after the node's start before the first step [s].
     duration_s : float
         Sim time to run [s]; 0 = until stopped.
     command_timeout_s : float
@@ -298,6 +306,7 @@ class SimNodeSettings:
     start_timeout_s: float = 60.0
     start_republish_s: float = 0.5
     start_observers: int = 0
+    start_settle_s: float = 0.0
     duration_s: float = 0.0
     command_timeout_s: float = 0.25
     diagnostics_period_s: float = 1.0

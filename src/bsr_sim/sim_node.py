@@ -19,7 +19,8 @@ Modes (``sim.mode``)
     last command and counted as a *miss*. Commands with another stamp are counted as stale (or
     early) and ignored. At start the t_0 measurements are republished every
     ``sim.start_republish_s`` until the first answer (the rest of the graph may still be
-    discovering); if none comes within ``sim.start_timeout_s`` the node fails (exit 1). Stamps
+    discovering) that comes ``sim.start_settle_s`` or later after the node's start; if none
+    comes within ``sim.start_timeout_s`` the node fails (exit 1). Stamps
     are exact integers of nanoseconds ``k * round(T * 1e9)``.
     ``realtime``: a steady-clock timer steps at 1/T with the latest command, or zero thrust if
     there is none or it is older than ``sim.command_timeout_s`` (steady clock); stamps are the
@@ -407,6 +408,8 @@ class SimNode(Node):
                 # an observer was not matched yet when t_0 was last published, so it may not
                 # have the run's first state: wait for a republication it does get
                 return
+            if time.monotonic() - self._start_wall < self.run_settings.start_settle_s:
+                return  # discovery may still be matching (sim.start_settle_s): wait
             self._started = True
             self._start_timer.cancel()
             self.get_logger().info(
