@@ -324,7 +324,8 @@ class _Monitor:
         with self.lock:
             ks = sorted(self.gt_wall)
             out: dict[str, Any] = {"sim_per_wall": None}
-            span = ks[1:] or ks  # lockstep: from the first step (t_0 waited at the start)
+            # lockstep: from the first step (t_0 is republished while the simulator waits)
+            span = ks if realtime else (ks[1:] or ks)
             if realtime and self.ref_start_ns is not None:  # the run, not the start's bursts
                 span = [k for k in ks if k >= self.ref_start_ns] or ks
             if len(span) >= 2:
