@@ -5,8 +5,8 @@ The test is the camera and the IMU: it renders noise-free frames of a robot on a
 publishes before each frame an IMU reading with a full quaternion (small roll and pitch, as a
 3DM-GX5 driver reports it). Each frame is answered by exactly one ``odom`` before the next is
 sent. One frame has no marker (odom must still come, from the prediction), one shows the marker
-0.4 m off (the raw fix shows it, the odometry must not follow), and a frame older than the last
-is dropped.
+0.4 m off (the raw fix shows it, the odometry must not follow), a frame older than the last
+is dropped, and the last frame republished gets the same odom and fix again.
 """
 
 from __future__ import annotations
@@ -145,7 +145,16 @@ def test_fixes_and_odometry_follow_a_rendered_pose_sequence(ros_domain, node_pro
         # a frame older than the last one is dropped: no odometry for it
         pub_img.publish(_image(5, renderer.render(_pose(5), noise=False)))
         client.spin_for(0.5)
+        # the last frame republished (as the simulator republishes t_0 for late joiners):
+        # the same odom and the same fix once more
+        pub_img.publish(_image(N - 1, renderer.render(_pose(N - 1), noise=False)))
+        client.wait_for(lambda: len(odoms) > N and len(fixes) > N - 1, timeout=10,
+                        what="odom and fix for the republished frame")
+        client.spin_for(0.3)
 
+    assert len(odoms) == N + 1 and len(fixes) == N
+    for again in (odoms, fixes):
+        assert again.pop(-1) == again[-1]  # every field equal
     stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in odoms]
     expected = [(_stamp(k).sec, _stamp(k).nanosec) for k in range(N)]
     assert stamps == expected  # exactly one odom per frame, in order, none for the old frame

@@ -324,10 +324,11 @@ def _record_launch(tmp: Path) -> tuple[dict[str, Any], Path, Path]:
 
 
 def _has_t0(path: Path) -> bool:
-    gt = f"{NS}/sim/ground_truth"
-    rec = read_recording(path, decode=[gt])
-    return any(m.message.header.stamp.sec == 0 and m.message.header.stamp.nanosec == 0
-               for m in rec.on(gt))
+    """The recording has the t_0 ground truth and the t_0 camera fix."""
+    topics = [f"{NS}/sim/ground_truth", f"{NS}/localization/camera_fix"]
+    rec = read_recording(path, decode=topics)
+    return all(any(m.message.header.stamp.sec == 0 and m.message.header.stamp.nanosec == 0
+                   for m in rec.on(topic)) for topic in topics)
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,9 @@ Publishes
 
 Per image (stamp ``t``)
     1. an image stamped before the last processed one is dropped (no output); one stamped
-       exactly like it (a republished frame) gets the same ``odom`` again;
+       exactly like it (a republished frame, e.g. the simulator's t_0 while it waits for its
+       observers) gets the same ``camera_fix`` and ``odom`` again, so a late subscriber
+       gets them too;
     2. the IMU readings stamped up to ``t`` are fused in time order, each stamp once (readings
        stamped later wait for the next image). If IMU readings are arriving (one within the
        last 0.5 s) but none is stamped ``>= t`` yet, the image waits up to
@@ -230,6 +232,7 @@ class LocalizationNode(Node):
         self._imu_wall = -math.inf  # time.monotonic() of the last IMU reading
         self._last_image_ns: int | None = None
         self._last_odom: Odometry | None = None
+        self._last_fix: PoseWithCovarianceStamped | None = None  # of the last frame, or None
         self._pending: tuple[Image, float] | None = None  # image waiting for its IMU
         self._info_key: tuple | None = None
         self.counts: dict[str, int] = dict.fromkeys(
@@ -411,10 +414,13 @@ class LocalizationNode(Node):
             return
         if self._last_image_ns is not None and ns == self._last_image_ns:
             self.counts["repeated_frames"] += 1
-            if self._last_odom is not None:
+            if self._last_odom is not None:  # odom first, as below
                 self._pub_odom.publish(self._last_odom)
+            if self._last_fix is not None:
+                self._pub_fix.publish(self._last_fix)
             return
         self._last_image_ns = ns
+        self._last_fix = None
         t = self._t(ns)
         self._fuse_imu_until(ns)
         fix = self._detect(msg, self._search_window(t))
@@ -476,6 +482,7 @@ class LocalizationNode(Node):
         m.pose.pose.position.z = float(self.camera.settings.marker_height_m)
         m.pose.pose.orientation = quaternion_msg(fix.yaw if fix.yaw is not None else 0.0)
         m.pose.covariance = _cov6(np.asarray(fix.covariance, dtype=float))
+        self._last_fix = m
         self._pub_fix.publish(m)
 
     def _publish_odom(self, img: Image, est: Estimate) -> None:
