@@ -322,6 +322,23 @@ def test_message_builders():
     assert (tcov[0, 0], tcov[5, 5]) == (0.04, 0.05)
     with pytest.raises(ValueError, match="state"):
         convert.make_odometry(0, [0.0, float("nan"), 0.0, 0.0, 0.0])
+    # a planar block with cross terms lands on (x, y, yaw) = axes (0, 1, 5), placed by hand
+    block = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 5.0], [3.0, 5.0, 6.0]])
+    want = np.zeros((6, 6))
+    want[0, 0], want[0, 1], want[0, 5], want[1, 1], want[1, 5], want[5, 5] = 1, 2, 3, 4, 5, 6
+    want = np.maximum(want, want.T)
+    full = np.arange(36.0).reshape(6, 6)
+    odom = convert.make_odometry(0, np.zeros(5), pose_covariance=block,
+                                 twist_covariance=full)
+    assert np.array_equal(np.asarray(odom.pose.covariance).reshape(6, 6), want)
+    assert np.array_equal(np.asarray(odom.twist.covariance), full.ravel())
+    assert np.asarray(odom.pose.covariance).dtype == np.float64
+    with pytest.raises(ValueError, match="pose covariance must have shape"):
+        convert.make_odometry(0, np.zeros(5), pose_covariance=np.eye(4))
+    with pytest.raises(ValueError, match="twist covariance must be finite"):
+        convert.make_odometry(0, np.zeros(5), twist_covariance=np.diag([1.0, math.inf]))
+    with pytest.raises(ValueError, match="state"):
+        convert.make_odometry(0, np.zeros(4))
     path = convert.make_path(0, [[0.0, 0.0, 0.0], [1.0, 0.5, math.pi / 2]],
                              stamps=[0, 50_000_000])
     assert len(path.poses) == 2 and path.header.frame_id == "pool"

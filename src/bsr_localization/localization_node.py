@@ -177,13 +177,13 @@ def imu_reading(msg: Any, yaw_offset_rad: float = 0.0) -> tuple[float | None, fl
     return yaw, rate
 
 
-def _cov6(diag3: NDArray) -> list[float]:
-    """6x6 row-major pose covariance: ``diag3`` (3x3 over x, y, yaw) on axes (0, 1, 5), the
-    unmeasured z, roll, pitch at :data:`UNKNOWN_VARIANCE`."""
+def _cov6(diag3: NDArray) -> NDArray:
+    """6x6 row-major pose covariance, flat float64 (36,): ``diag3`` (3x3 over x, y, yaw) on
+    axes (0, 1, 5), the unmeasured z, roll, pitch at :data:`UNKNOWN_VARIANCE`."""
     out = np.diag([0.0, 0.0, UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, 0.0])
     idx = np.array([0, 1, 5])
     out[np.ix_(idx, idx)] = diag3
-    return [float(v) for v in out.ravel()]
+    return out.ravel()
 
 
 class LocalizationNode(Node):

@@ -135,24 +135,33 @@ def to_stamp(stamp: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------- odometry
-def _cov6(cov: ArrayLike | None, planar_idx: tuple[int, ...], what: str) -> list[float]:
-    """A 6x6 row-major covariance from ``None`` (zeros), a full (6, 6)/(36,) matrix or a
-    planar block over ``planar_idx`` of the 6 axes (x, y, z, rot x, rot y, rot z)."""
-    out = np.zeros((6, 6))
+_PLANAR_FLAT: dict[tuple[int, ...], np.ndarray] = {}  # flat (6x6) indices of a planar block
+
+
+def _cov6(cov: ArrayLike | None, planar_idx: tuple[int, ...], what: str) -> np.ndarray:
+    """A 6x6 row-major covariance, flat float64 (36,), from ``None`` (zeros), a full
+    (6, 6)/(36,) matrix or a planar block over ``planar_idx`` of the 6 axes (x, y, z, rot x,
+    rot y, rot z). An ndarray, not a list: the message's setter then skips its per-element
+    checks (the finiteness is checked here)."""
+    out = np.zeros(36)
     if cov is None:
-        return out.ravel().tolist()
+        return out
     c = np.asarray(cov, dtype=float)
     k = len(planar_idx)
     if c.shape in ((6, 6), (36,)):
-        out = c.reshape(6, 6)
+        out[:] = c.ravel()
     elif c.shape == (k, k):
-        out[np.ix_(planar_idx, planar_idx)] = c
+        flat = _PLANAR_FLAT.get(planar_idx)
+        if flat is None:
+            idx = np.asarray(planar_idx)
+            flat = _PLANAR_FLAT[planar_idx] = (6 * idx[:, None] + idx).ravel()
+        out[flat] = c.ravel()
     else:
         raise ValueError(f"{what} covariance must have shape (6, 6), (36,) or ({k}, {k}), "
                          f"got {c.shape}")
-    if not np.all(np.isfinite(out)):
+    if not np.isfinite(out).all():
         raise ValueError(f"{what} covariance must be finite")
-    return out.ravel().tolist()
+    return out
 
 
 def make_odometry(
@@ -179,18 +188,20 @@ def make_odometry(
     from nav_msgs.msg import Odometry
 
     s = np.asarray(state, dtype=float)
-    if s.shape != (5,) or not np.all(np.isfinite(s)):
+    values = s.tolist() if s.shape == (5,) else []
+    if len(values) != 5 or not all(math.isfinite(v) for v in values):
         raise ValueError(f"state must be 5 finite numbers [x, y, theta, u, r], got {state!r}")
+    x, y, theta, u, r = values
     msg = Odometry()
     msg.header.stamp = to_stamp(stamp)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
-    msg.pose.pose.position.x = float(s[0])
-    msg.pose.pose.position.y = float(s[1])
-    msg.pose.pose.orientation = quaternion_msg(s[2])
+    msg.pose.pose.position.x = x
+    msg.pose.pose.position.y = y
+    msg.pose.pose.orientation = quaternion_msg(theta)
     msg.pose.covariance = _cov6(pose_covariance, (0, 1, 5), "pose")
-    msg.twist.twist.linear.x = float(s[3])
-    msg.twist.twist.angular.z = float(s[4])
+    msg.twist.twist.linear.x = u
+    msg.twist.twist.angular.z = r
     msg.twist.covariance = _cov6(twist_covariance, (0, 5), "twist")
     return msg
 

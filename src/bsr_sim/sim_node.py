@@ -203,6 +203,10 @@ class SimNode(Node):
         values = declare_and_validate(self, specs + self._camera.specs())
         self.model = ModelParams.from_flat(values)
         self.settings = SimSettings.from_flat(values)
+        # the IMU's constant covariances, as float64 arrays (the message setters' fast path)
+        self._imu_cov = tuple(np.diag([_VAR_FLOOR, _VAR_FLOOR, max(std**2, _VAR_FLOOR)]).ravel()
+                              for std in (self.settings.yaw_noise_std_rad,
+                                          self.settings.yaw_rate_noise_std_radps))
         self.run_settings = rs = SimNodeSettings.from_flat(values)
         self.geometry = ThrusterGeometry.from_flat(values)
         use_sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -275,19 +279,14 @@ class SimNode(Node):
     # ------------------------------------------------------------------ publishing
     def _publish_measurements(self) -> None:
         stamp = self._stamp()
-        s = self.settings
         yaw, rate = self.sim.imu()
         imu = Imu()
         imu.header.stamp = stamp
         imu.header.frame_id = "base_link"
         imu.orientation = quaternion_msg(yaw)
-        imu.orientation_covariance = [
-            _VAR_FLOOR, 0.0, 0.0, 0.0, _VAR_FLOOR, 0.0, 0.0, 0.0,
-            max(s.yaw_noise_std_rad**2, _VAR_FLOOR)]
+        imu.orientation_covariance = self._imu_cov[0]
         imu.angular_velocity.z = rate
-        imu.angular_velocity_covariance = [
-            _VAR_FLOOR, 0.0, 0.0, 0.0, _VAR_FLOOR, 0.0, 0.0, 0.0,
-            max(s.yaw_rate_noise_std_radps**2, _VAR_FLOOR)]
+        imu.angular_velocity_covariance = self._imu_cov[1]
         imu.linear_acceleration_covariance[0] = -1.0  # not measured
         self._pub_imu.publish(imu)
         # the image next (the loop waits for it), the ground truth (observers only) last
