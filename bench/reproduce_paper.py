@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from bsr_model.excitation import plan_excitation
 from bsr_model.identification import identify
 from bsr_model.params import ModelParams
 from bsr_mpc.backstepping import BacksteppingSettings
 from bsr_mpc.base import wrap_angle
+from bsr_mpc.excitation import plan_excitation
 from bsr_mpc.mpc import MpcSettings
 from bsr_mpc.trajectories import POOL_LENGTH_M, POOL_WIDTH_M, make_trajectory
 from bsr_sim.runner import RunResult, make_controller, metrics, run_closed_loop
@@ -455,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     # identification
     res = ident["res"]
     md += ["## Identification (Sec. 2.3)", "",
-           f"Open-loop excitation (`bsr_model.excitation`: surge pulses at the largest "
+           f"Open-loop excitation (`bsr_mpc.excitation`: surge pulses at the largest "
            f"allowed slope and levels below the literal drag peak, a yaw chirp "
            f"0.02-0.8 Hz with a slow offset), {ident['duration_s']:.0f} s at 20 Hz, planned "
            f"to keep 0.2 m from the walls for both drag readings (clearance "

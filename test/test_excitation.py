@@ -1,4 +1,4 @@
-"""Open-loop excitation for identification runs (bsr_model.excitation).
+"""Open-loop excitation for identification runs (bsr_mpc.excitation).
 
 References: the planned input is checked by an independent simulation with
 ``bsr_model.dynamics.integrate`` for both drag readings (walls of the 3.5 m x 2.5 m pool,
@@ -15,7 +15,8 @@ import pytest
 
 from bsr_model.config import ConfigError
 from bsr_model.dynamics import integrate
-from bsr_model.excitation import (
+from bsr_model.params import ModelParams
+from bsr_mpc.excitation import (
     ExcitationError,
     ExcitationSettings,
     OpenLoopController,
@@ -23,7 +24,6 @@ from bsr_model.excitation import (
     excitation_inputs,
     plan_excitation,
 )
-from bsr_model.params import ModelParams
 from bsr_sim.runner import metrics, run_closed_loop
 
 P = ModelParams()  # paper values, literal drag

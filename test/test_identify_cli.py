@@ -1,7 +1,7 @@
 """``bsr-identify`` (bsr_sim.identify_cli) on simulated identification runs.
 
 The reference is the plant the data came from: the paper's literal model, driven open loop by
-the pool excitation (bsr_model.excitation) through ``bsr_sim.sim_core.Simulator`` with its IMU
+the pool excitation (bsr_mpc.excitation) through ``bsr_sim.sim_core.Simulator`` with its IMU
 yaw noise (0.005 rad) and 3 mm camera-like position noise at 20 Hz, logged in the CSV format
 of ``bsr-simulate --out``. The re-identified model is then judged by what it is for: an
 improved MPC built on it must track the pool square as well as one built on the true model.
@@ -22,8 +22,8 @@ import pytest
 import yaml
 
 from bsr_model.dynamics import rk4_step
-from bsr_model.excitation import plan_excitation
 from bsr_model.params import ModelParams
+from bsr_mpc.excitation import plan_excitation
 from bsr_mpc.mpc import MpcSettings
 from bsr_mpc.trajectories import make_trajectory
 from bsr_sim.identify_cli import _yaml_float, main

@@ -50,9 +50,9 @@ EXCITATION_DURATION_S = 120.0
 
 def excitation_plan():
     """The identification run behind trajectory ``excitation`` (and controller ``open_loop``):
-    :func:`bsr_model.excitation.plan_excitation` for 120 s from the pool centre, seed 0, on the
+    :func:`bsr_mpc.excitation.plan_excitation` for 120 s from the pool centre, seed 0, on the
     default model and limits. Deterministic, so every process plans the same run."""
-    from bsr_model.excitation import plan_excitation
+    from bsr_mpc.excitation import plan_excitation
 
     return plan_excitation(EXCITATION_DURATION_S, ModelParams(), seed=0)
 

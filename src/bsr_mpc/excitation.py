@@ -46,12 +46,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from bsr_mpc.base import StepInfo
-from bsr_mpc.trajectories import POOL_LENGTH_M, POOL_WIDTH_M, Trajectory
+from bsr_model.config import ConfigError, Param, validate
+from bsr_model.dynamics import rk4_step
+from bsr_model.params import ModelParams
 
-from .config import ConfigError, Param, validate
-from .dynamics import rk4_step
-from .params import ModelParams
+from .base import StepInfo
+from .trajectories import POOL_LENGTH_M, POOL_WIDTH_M, Trajectory
 
 __all__ = [
     "EXCITATION_PARAMS",
@@ -595,7 +595,7 @@ class PlannedPath(Trajectory):
                        wall_margin: float | None = None) -> Any:
         """The plan's own verification (its input, not a feed-forward derived from the path,
         is what an open-loop run applies): limits, increments, walls, speeds for both drags."""
-        from bsr_mpc.trajectories import Feasibility
+        from .trajectories import Feasibility
 
         if self._check.ok:
             return Feasibility(True)
