@@ -13,7 +13,9 @@ minimum-norm (pseudo-inverse) solution of that linear system. :class:`Allocator`
 therefore enumerates all ``3^n`` patterns (each thruster at its lower limit, its upper
 limit, or free; 81 for four thrusters) with their pseudo-inverses precomputed once, solves
 all of them in one batched product, keeps the candidates that respect every limit and
-reproduce ``w``, and returns the one of least norm. No iteration, no tolerance-driven
+reproduce ``w``, and returns the one of least norm. When the all-free candidate (the plain
+pseudo-inverse) lies strictly inside every limit it is that solution, and it is returned
+without the batch. No iteration, no tolerance-driven
 termination: the same input gives the same bits.
 
 When ``w`` is not achievable the request is first replaced by an achievable target, by the
@@ -178,6 +180,9 @@ class Allocator:
             If ``wrench`` is not two finite numbers.
         """
         w = _as_wrench(wrench)
+        t = self._unsaturated(w)
+        if t is not None:  # the common case (the MPC's box never saturates a thruster)
+            return Allocation(thrusts=t, wrench=self._E @ t, requested=w, exact=True)
         exact = self.achievable(w)
         target = w if exact else self._target(w)
         t = self._solve(target)
@@ -224,6 +229,16 @@ class Allocator:
         lo, hi = self.fu_range(fr)
         fu = min(max(float(w[0]), lo), hi)
         return np.array([fu, fr])
+
+    def _unsaturated(self, w: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """The minimum-norm solution of ``E T = w`` when it lies strictly inside every limit
+        (else None). It is then the solution of (1): no feasible ``T`` has a smaller norm,
+        and the enumeration would pick it too (pattern 0, every thruster free)."""
+        t = self._M[0] @ w
+        if np.all((t > self._lo) & (t < self._hi)) and \
+                np.abs(self._E @ t - w).max() <= 1e-9 * (1.0 + np.abs(w).max()):
+            return t + 0.0  # no -0.0
+        return None
 
     def _solve(self, w: NDArray[np.float64]) -> NDArray[np.float64]:
         T = np.einsum("kij,kj->ki", self._M, w - self._c) + self._b      # (m, n)
