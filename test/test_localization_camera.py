@@ -150,6 +150,22 @@ def test_project_agrees_with_numpy_distortion_model() -> None:
     np.testing.assert_allclose(cam.project(pts), expected, atol=1e-6)
 
 
+@pytest.mark.parametrize("yaw", [0.0, 0.7])
+def test_project_point_equals_opencv_projection(yaw: float) -> None:
+    """The one-point projection of the search window against cv2.projectPoints (through
+    project) with Table 2's distortion, and the hand-decoded pinhole point."""
+    cam = CameraModel(CameraSettings(yaw_rad=yaw))
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(0.0, 3.5, 300), rng.uniform(0.0, 2.5, 300),
+                           rng.uniform(0.0, 0.6, 300)])
+    got = np.array([cam.project_point(*p) for p in pts])
+    np.testing.assert_allclose(got, cam.project(pts), rtol=0, atol=1e-9)
+    assert cam.project_point(*_pinhole().center[:2], 0.4) == pytest.approx((CX, CY))
+    assert _pinhole().project_point(1.75 + 0.64, 1.35 - 0.32, 0.4) == pytest.approx(
+        (480.4650, 275.4109), abs=1e-4)
+    assert all(math.isnan(v) for v in cam.project_point(1.0, 1.0, 4.0))  # behind it
+
+
 def test_whole_pool_in_view_at_the_marker_plane() -> None:
     cam = CameraModel()
     # default marker plane, 0.4 m: the corner (0, 2.5) lands at v = 5.76 (hand-decoded above)

@@ -368,6 +368,9 @@ class CameraModel:
         #: Camera centre in pool [m].
         self.center = np.array([s.position_m[0], s.position_m[1], s.height_m])
         self._rvec, _ = cv2.Rodrigues(self.R_cw)
+        self._R_cw_rows = self.R_cw.tolist()  # plain floats for project_point
+        self._center_f = self.center.tolist()
+        self._dist_f = self.dist.tolist()
         self._tvec = -self.R_cw @ self.center
 
     @property
@@ -407,6 +410,28 @@ class CameraModel:
             px[:, 0] += self.settings.skew * yd
             out[front] = px
         return out
+
+    def project_point(self, x: float, y: float, z: float) -> tuple[float, float]:
+        """Distorted pixel ``(u, v)`` of one point ``(x, y, z)`` [m] in ``pool``.
+
+        The same model as :meth:`project` (pinhole, ``plumb_bob`` distortion, skew) in plain
+        floats, about ten times faster for a single point (``cv2.projectPoints``'s call
+        overhead dominates there): for the localization's per-frame search window. NaN when
+        the point is not in front of the camera.
+        """
+        R, c = self._R_cw_rows, self._center_f
+        d = (float(x) - c[0], float(y) - c[1], float(z) - c[2])
+        pc = [r[0] * d[0] + r[1] * d[1] + r[2] * d[2] for r in R]
+        if not pc[2] > 1e-9:
+            return math.nan, math.nan
+        xn, yn = pc[0] / pc[2], pc[1] / pc[2]
+        k1, k2, p1, p2, k3 = self._dist_f
+        r2 = xn * xn + yn * yn
+        f = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = xn * f + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+        yd = yn * f + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+        st = self.settings
+        return st.fx * xd + st.skew * yd + st.cx, st.fy * yd + st.cy
 
     def distort_normalized(self, xy: ArrayLike) -> NDArray:
         """Apply the ``plumb_bob`` model to ideal normalized coordinates, shape (N, 2)."""

@@ -452,7 +452,7 @@ class LocalizationNode(Node):
         if est is None:
             return None
         z = self.camera.settings.marker_height_m
-        u, v = self.camera.project([float(est.state[0]), float(est.state[1]), z])[0]
+        u, v = self.camera.project_point(float(est.state[0]), float(est.state[1]), z)
         if not (math.isfinite(u) and math.isfinite(v)):
             return None
         u0, v0 = int(math.floor(u)) - half, int(math.floor(v)) - half
