@@ -50,10 +50,10 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 
 from bsr_model.config import ConfigError, Param, validate
 from bsr_model.params import MODEL_PARAMS, ModelParams
+from bsr_ros.cdr import odometry_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
-    make_odometry,
     quaternion_msg,
     quaternion_to_yaw,
     stamp_to_ns,
@@ -231,7 +231,7 @@ class LocalizationNode(Node):
         self._input_ns: int | None = None  # stamp of the last applied wrench (dynamic model)
         self._imu_wall = -math.inf  # time.monotonic() of the last IMU reading
         self._last_image_ns: int | None = None
-        self._last_odom: Odometry | None = None
+        self._last_odom: bytes | None = None  # serialized
         self._last_fix: PoseWithCovarianceStamped | None = None  # of the last frame, or None
         self._pending: tuple[Image, float] | None = None  # image waiting for its IMU
         self._info_key: tuple | None = None
@@ -486,10 +486,11 @@ class LocalizationNode(Node):
         self._pub_fix.publish(m)
 
     def _publish_odom(self, img: Image, est: Estimate) -> None:
+        # serialized here (bsr_ros.cdr): building the message in Python and rclpy's
+        # conversion of it took ~0.2 ms of the loop's critical path
         P = np.asarray(est.covariance)
-        odom = make_odometry(img.header.stamp, est.state,
-                             pose_covariance=P[np.ix_([0, 1, 2], [0, 1, 2])],
-                             twist_covariance=P[np.ix_([3, 4], [3, 4])])
+        odom = odometry_cdr(stamp_to_ns(img.header.stamp), est.state,
+                            pose_covariance=P[:3, :3], twist_covariance=P[3:, 3:])
         self._last_odom = odom
         self.counts["odom"] += 1
         self._pub_odom.publish(odom)

@@ -74,13 +74,12 @@ from bsr_mpc.backstepping import BACKSTEPPING_PARAMS, BacksteppingSettings
 from bsr_mpc.mpc import MPC_PARAMS, MpcSettings
 from bsr_mpc.trajectories import Trajectory
 from bsr_mpc.trajectory_node import reference_from_cdr
+from bsr_ros.cdr import OdometryView, odometry_from_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
     make_path,
     ns_to_stamp,
-    odometry_to_state,
-    stamp_to_ns,
 )
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
@@ -182,7 +181,9 @@ class ControllerNode(Node):
         # took tens (a loop stall when the reference arrives mid-run)
         self.create_subscription(MultiDOFJointTrajectory, "reference/trajectory",
                                  self._on_reference, latched_qos(), raw=True)
-        self.create_subscription(Odometry, "odom", self._on_odom, sensor_qos())
+        # serialized too: odometry_from_cdr reads the five numbers where rclpy built ~40
+        # Python objects (0.13 ms of the loop's critical path)
+        self.create_subscription(Odometry, "odom", self._on_odom, sensor_qos(), raw=True)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         watch = min(0.05, s.stale_odom_s / 4.0)
@@ -208,14 +209,22 @@ class ControllerNode(Node):
             f"reference: {len(ref.times)} points, {ref.duration:.2f} s, start at "
             f"{start_ns / _NS:.3f} s")
 
-    def _on_odom(self, msg: Any) -> None:
-        stamp_ns = stamp_to_ns(msg.header.stamp)
+    def _on_odom(self, raw: bytes) -> None:
+        try:
+            odom = odometry_from_cdr(raw)
+        except ValueError as exc:  # not even a stamp to answer with
+            self.counts["invalid_odometry"] += 1
+            self.get_logger().warning(f"unreadable odometry dropped: {exc}",
+                                      throttle_duration_sec=1.0)
+            return
+        stamp_ns = odom.stamp_ns
+        stamp = ns_to_stamp(stamp_ns)
         if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
             if stamp_ns == self._last_stamp_ns and self._last_wrench is not None:
                 # the same measurement again (the lockstep simulator republishes its first
                 # one until answered): repeat the answer, do not step the controller again
                 self.counts["repeated_stamp"] += 1
-                self._publish_wrench(msg.header.stamp, *self._last_wrench)
+                self._publish_wrench(stamp, *self._last_wrench)
             else:
                 self.counts["ignored_old_stamp"] += 1
             return
@@ -225,14 +234,14 @@ class ControllerNode(Node):
             self._stale = False
             self.get_logger().info("odometry resumed")
         self.counts["answered"] += 1
-        tau, info, level, message = self._decide(stamp_ns, msg)
+        tau, info, level, message = self._decide(stamp_ns, odom)
         if tau is None:
             self._zero_command()
             tau = np.zeros(2)
         else:
             self._zeroed = False
         self._last_wrench = (float(tau[0]), float(tau[1]))
-        self._publish_wrench(msg.header.stamp, *self._last_wrench)
+        self._publish_wrench(stamp, *self._last_wrench)
         self.state = message
         if level != "OK":
             self._last_fault = message
@@ -245,14 +254,14 @@ class ControllerNode(Node):
             if pred.ndim == 2 and pred.shape[0] > 0 and self._pub_pred.get_subscription_count():
                 T_ns = round(self.model.T * _NS)
                 stamps = [ns_to_stamp(stamp_ns + (k + 1) * T_ns) for k in range(pred.shape[0])]
-                self._pub_pred.publish(make_path(msg.header.stamp, pred[:, :3],
+                self._pub_pred.publish(make_path(stamp, pred[:, :3],
                                                  frame_id="pool", stamps=stamps))
         self._publish_step_diagnostics(stamp_ns, info, level, message)
 
-    def _decide(self, stamp_ns: int, msg: Any) -> tuple[Any, Any, str, str]:
+    def _decide(self, stamp_ns: int, odom: OdometryView) -> tuple[Any, Any, str, str]:
         """``(tau or None for zero, step info or None, level, message)`` for one odometry."""
         try:
-            x = odometry_to_state(msg)
+            x = odom.state()
         except ValueError as exc:
             x, why = None, str(exc)
         else:

@@ -35,7 +35,6 @@ points, with continuous heading.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -55,6 +54,7 @@ from bsr_mpc.trajectories import (
     TrajectoryError,
     make_trajectory,
 )
+from bsr_ros.cdr import CdrReader
 from bsr_ros.convert import (
     controller_step,
     make_path,
@@ -297,42 +297,6 @@ def reference_from_msg(msg: Any) -> tuple[int, SampledTrajectory]:
     return stamp_to_ns(msg.header.stamp), SampledTrajectory(ts, xs, acc, name="reference")
 
 
-class _CdrReader:
-    """Sequential reader of a plain-CDR (XCDR1) serialized ROS 2 message (the 4-byte
-    encapsulation header, then fields aligned to their size from the end of it)."""
-
-    def __init__(self, raw: bytes) -> None:
-        if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
-            raise ValueError("not a plain CDR message (encapsulation header)")
-        self.e = "<" if raw[1] == 1 else ">"
-        self.b = raw
-        self.o = 4
-
-    def _take(self, fmt: str, size: int, align: int) -> tuple:
-        self.o += (-(self.o - 4)) % align
-        if self.o + size > len(self.b):
-            raise ValueError(f"serialized reference ends early (at byte {self.o})")
-        out = struct.unpack_from(self.e + fmt, self.b, self.o)
-        self.o += size
-        return out
-
-    def u32(self) -> int:
-        return self._take("I", 4, 4)[0]
-
-    def count(self, item_bytes: int) -> int:
-        n = self.u32()
-        if n * item_bytes > len(self.b) - self.o:
-            raise ValueError(f"sequence of {n} items does not fit in the serialized reference")
-        return n
-
-    def doubles(self, n: int) -> tuple:
-        return self._take(f"{n}d", 8 * n, 8) if n else ()
-
-    def skip_string(self) -> None:
-        n = self.count(1)
-        self.o += n
-
-
 def reference_from_cdr(raw: bytes) -> tuple[int, SampledTrajectory]:
     """:func:`reference_from_msg` of a *serialized* ``MultiDOFJointTrajectory``.
 
@@ -347,9 +311,8 @@ def reference_from_cdr(raw: bytes) -> tuple[int, SampledTrajectory]:
         A malformed or truncated serialization, and whatever :func:`reference_from_msg`
         refuses.
     """
-    r = _CdrReader(raw)
-    sec, nsec = r._take("iI", 8, 4)
-    start_ns = sec * _NS + nsec
+    r = CdrReader(raw, "serialized reference")
+    start_ns = r.stamp_ns()
     r.skip_string()  # header.frame_id
     for _ in range(r.count(4)):  # joint_names
         r.skip_string()
@@ -366,10 +329,10 @@ def reference_from_cdr(raw: bytes) -> tuple[int, SampledTrajectory]:
         vel = r.doubles(6 * n_vel)
         n_acc = r.count(48)
         ac = r.doubles(6 * n_acc)
-        t_sec, t_nsec = r._take("iI", 8, 4)
+        t_ns = r.stamp_ns()
         if not n_tf or not n_vel:
             raise ValueError(f"reference point {k} lacks transforms[0] or velocities[0]")
-        ts[k] = (t_sec * _NS + t_nsec) / _NS
+        ts[k] = t_ns / _NS
         xs[k] = (tf[0], tf[1], quaternion_to_yaw(tf[3:7]), vel[0], vel[5])
         if n_acc:
             acc[k] = (ac[0], ac[5])

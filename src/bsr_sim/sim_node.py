@@ -50,10 +50,10 @@ from sensor_msgs.msg import CameraInfo, Image, Imu, JointState
 from bsr_model.config import ConfigError, Param
 from bsr_model.dynamics import ModelDivergence
 from bsr_model.params import MODEL_PARAMS, ModelParams
+from bsr_ros.cdr import odometry_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
-    make_odometry,
     ns_to_stamp,
     quaternion_msg,
     stamp_to_ns,
@@ -294,7 +294,7 @@ class SimNode(Node):
             self._camera.publish(stamp, self.sim.state)
         if not self._started:
             self._observers_at_t0 = self._pub_gt.get_subscription_count()
-        self._pub_gt.publish(make_odometry(stamp, self.sim.state))
+        self._pub_gt.publish(odometry_cdr(stamp_to_ns(stamp), self.sim.state))  # serialized
         if self._pub_clock is not None:
             # /clock last: each of its subscribers (every node) wakes up for it, which would
             # otherwise hold up the image; the nodes act on the measurements' stamps, and

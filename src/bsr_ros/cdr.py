@@ -1,0 +1,183 @@
+"""Plain-CDR (XCDR1) reading and writing of the loop's hot messages, without rclpy objects.
+
+A ROS 2 message serialized by rmw_fastrtps is a 4-byte encapsulation header (``00 01`` little
+endian, ``00 00`` big endian, then two option bytes) followed by the fields in order, each
+aligned to its own size counted from the end of that header; a string is a ``uint32`` length
+(with the terminating NUL) and its bytes.
+
+Building a ``nav_msgs/Odometry`` in Python and letting rclpy convert it cost about 0.2 ms
+on this project's 2-core machine, and deserializing one into Python objects another 0.13 ms;
+both sit on the loop's critical path (the localization's ``odom`` to the controller). The
+functions here do the same in a few microseconds. :func:`odometry_cdr` writes what
+``rclpy.serialization.serialize_message`` would (padding bytes zero), :func:`odometry_from_cdr`
+reads the stamp and the planar state back; the tests check both against rclpy's own
+serialization.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .convert import _cov6, quaternion_to_yaw
+
+__all__ = ["CdrReader", "OdometryView", "odometry_cdr", "odometry_from_cdr"]
+
+_NS = 1_000_000_000
+_LE_HEADER = b"\x00\x01\x00\x00"
+_STAMP = struct.Struct("<iI")
+_ODOM_DOUBLES = struct.Struct("<85d")  # pose (7), its covariance (36), twist (6), covariance
+
+
+class CdrReader:
+    """Sequential reader of a plain-CDR serialized message.
+
+    Parameters
+    ----------
+    raw : bytes
+        The serialized message, encapsulation header included.
+    what : str
+        What it is, for the error messages (``"serialized reference"``, ...).
+
+    Raises
+    ------
+    ValueError
+        Not plain CDR (encapsulation header), or (from the readers) a field past the end.
+    """
+
+    def __init__(self, raw: bytes, what: str = "serialized message") -> None:
+        if len(raw) < 4 or raw[0] != 0 or raw[1] not in (0, 1):
+            raise ValueError(f"{what}: not a plain CDR message (encapsulation header)")
+        self.e = "<" if raw[1] == 1 else ">"
+        self.b = raw
+        self.o = 4
+        self.what = what
+
+    def take(self, fmt: str, size: int, align: int) -> tuple:
+        """Unpack ``fmt`` (``size`` bytes) at the next offset aligned to ``align``."""
+        self.o += (-(self.o - 4)) % align
+        if self.o + size > len(self.b):
+            raise ValueError(f"{self.what} ends early (at byte {self.o})")
+        out = struct.unpack_from(self.e + fmt, self.b, self.o)
+        self.o += size
+        return out
+
+    def u32(self) -> int:
+        """One ``uint32``."""
+        return self.take("I", 4, 4)[0]
+
+    def count(self, item_bytes: int) -> int:
+        """A sequence length, checked against the bytes left (``item_bytes`` per item)."""
+        n = self.u32()
+        if n * item_bytes > len(self.b) - self.o:
+            raise ValueError(f"sequence of {n} items does not fit in the {self.what}")
+        return n
+
+    def doubles(self, n: int) -> tuple:
+        """``n`` float64 values."""
+        return self.take(f"{n}d", 8 * n, 8) if n else ()
+
+    def stamp_ns(self) -> int:
+        """A ``builtin_interfaces/Time`` as integer nanoseconds."""
+        sec, nsec = self.take("iI", 8, 4)
+        return sec * _NS + nsec
+
+    def skip_string(self) -> None:
+        """Step over a string."""
+        n = self.count(1)
+        self.o += n
+
+
+def _string(s: str, offset: int) -> bytes:
+    """A CDR string at body ``offset`` (4-aligned), padded to the next multiple of 4."""
+    data = s.encode() + b"\x00"
+    out = struct.pack("<I", len(data)) + data
+    return out + b"\x00" * ((-(offset + len(out))) % 4)
+
+
+def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | None = None,
+                 twist_covariance: ArrayLike | None = None, frame_id: str = "pool",
+                 child_frame_id: str = "base_link") -> bytes:
+    """A serialized (little-endian plain CDR) ``nav_msgs/Odometry``.
+
+    The same message as :func:`bsr_ros.convert.make_odometry` with full covariances.
+
+    Parameters
+    ----------
+    stamp_ns : int
+        ``header.stamp`` [ns], >= 0.
+    state : array_like, shape (5,)
+        ``[x, y, theta, u, r]``: pose in ``frame_id`` [m, m, rad], twist in
+        ``child_frame_id`` (u [m/s] along x, r [rad/s] about z).
+    pose_covariance, twist_covariance : array_like
+        Full (6, 6) / (36,) row-major covariances, or the planar blocks: (3, 3) over
+        ``(x, y, yaw)`` [m^2, rad^2] and (2, 2) over ``(u, r)`` [(m/s)^2, (rad/s)^2], as
+        :func:`~bsr_ros.convert.make_odometry` takes them; None: zeros.
+
+    Raises
+    ------
+    ValueError
+        Non-finite state or covariance, wrong shapes, a negative stamp.
+    """
+    s = np.asarray(state, dtype=float)
+    values = s.tolist() if s.shape == (5,) else []
+    if len(values) != 5 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"state must be 5 finite numbers [x, y, theta, u, r], got {state!r}")
+    x, y, th, u, r = values
+    pc = _cov6(pose_covariance, (0, 1, 5), "pose")
+    tc = _cov6(twist_covariance, (0, 5), "twist")
+    stamp_ns = int(stamp_ns)
+    if stamp_ns < 0:
+        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
+    head = _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS)
+    head += _string(frame_id, len(head))
+    head += _string(child_frame_id, len(head))
+    head += b"\x00" * ((-len(head)) % 8)
+    h = 0.5 * th
+    values = [x, y, 0.0, 0.0, 0.0, math.sin(h), math.cos(h), *pc.tolist(),
+              u, 0.0, 0.0, 0.0, 0.0, r, *tc.tolist()]
+    return _LE_HEADER + head + _ODOM_DOUBLES.pack(*values)
+
+
+class OdometryView(NamedTuple):
+    """The fields of a serialized ``nav_msgs/Odometry`` the loop uses (see
+    :func:`odometry_from_cdr`): stamp [ns], position ``x, y`` [m], orientation quaternion
+    ``(x, y, z, w)``, ``u = twist.linear.x`` [m/s], ``r = twist.angular.z`` [rad/s]."""
+
+    stamp_ns: int
+    x: float
+    y: float
+    orientation: tuple[float, float, float, float]
+    u: float
+    r: float
+
+    def state(self) -> NDArray[np.float64]:
+        """``[x, y, theta, u, r]``, the same numbers as
+        :func:`bsr_ros.convert.odometry_to_state` of the deserialized message (``theta`` by
+        :func:`~bsr_ros.convert.quaternion_to_yaw`, which raises ValueError for an
+        orientation that is not a rotation)."""
+        return np.array([self.x, self.y, quaternion_to_yaw(self.orientation), self.u, self.r],
+                        dtype=float)
+
+
+def odometry_from_cdr(raw: bytes) -> OdometryView:
+    """Read a serialized ``nav_msgs/Odometry`` (plain CDR, either byte order).
+
+    Raises
+    ------
+    ValueError
+        Not plain CDR, or truncated.
+    """
+    rd = CdrReader(raw, "serialized odometry")
+    stamp = rd.stamp_ns()
+    rd.skip_string()  # header.frame_id
+    rd.skip_string()  # child_frame_id
+    px, py, _pz, qx, qy, qz, qw = rd.doubles(7)
+    rd.doubles(36)
+    lin_x, _, _, _, _, ang_z = rd.doubles(6)
+    rd.doubles(36)  # twist.covariance: only that the message is whole
+    return OdometryView(stamp, px, py, (qx, qy, qz, qw), lin_x, ang_z)

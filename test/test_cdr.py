@@ -1,0 +1,103 @@
+"""bsr_ros.cdr against rclpy's own serialization and a frame encoded by hand.
+
+* odometry_cdr's bytes deserialize (rclpy) to exactly the message make_odometry builds, for
+  planar, full and no covariances, and equal rclpy's serialization except in its padding
+  bytes (which rclpy leaves unset).
+* odometry_from_cdr reads rclpy's serialization to exactly odometry_to_state's numbers, and a
+  big-endian frame written field by field here to the numbers put in.
+* Truncated or foreign bytes, non-finite input and a non-rotation are refused.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
+
+from bsr_ros.cdr import odometry_cdr, odometry_from_cdr  # noqa: E402
+from bsr_ros.convert import make_odometry, odometry_to_state  # noqa: E402
+
+RNG = np.random.default_rng(7)
+
+
+def _cases():
+    for k in range(20):
+        state = RNG.normal(size=5) * [1.0, 1.0, 3.0, 0.2, 0.1]
+        a, b = RNG.normal(size=(3, 3)), RNG.normal(size=(2, 2))
+        yield (k * 987_654_321 + 3, state, a @ a.T, b @ b.T)
+    yield (0, np.zeros(5), None, None)
+    full = RNG.normal(size=(6, 6))
+    yield (5 * 10**9, np.array([3.5, 2.5, -math.pi, 0.0, 0.0]), full, full.ravel())
+
+
+@pytest.mark.parametrize("frame, child", [("pool", "base_link"), ("odom_frame_x", "b")])
+def test_odometry_cdr_is_what_rclpy_serializes(frame, child):
+    for stamp, state, pc, tc in _cases():
+        want = make_odometry(stamp, state, frame_id=frame, child_frame_id=child,
+                             pose_covariance=pc, twist_covariance=tc)
+        raw = odometry_cdr(stamp, state, pc, tc, frame_id=frame, child_frame_id=child)
+        assert deserialize_message(raw, Odometry) == want
+        ref = serialize_message(want)
+        assert len(raw) == len(ref)
+        # the same bytes but for the padding after the strings (zero here, unset by rclpy)
+        head = 4 + 8 + 4 + len(frame) + 1
+        pad1 = (-(head - 4)) % 4
+        pad2_at = head + pad1 + 4 + len(child) + 1
+        pad2 = (-(pad2_at - 4)) % 8
+        for lo, hi in ((0, head), (head + pad1, pad2_at), (pad2_at + pad2, len(ref))):
+            assert raw[lo:hi] == ref[lo:hi]
+        assert raw[head:head + pad1] == b"\x00" * pad1
+        assert raw[pad2_at:pad2_at + pad2] == b"\x00" * pad2
+
+
+def test_odometry_from_cdr_reads_rclpys_serialization():
+    for stamp, state, pc, tc in _cases():
+        msg = make_odometry(stamp, state, pose_covariance=pc, twist_covariance=tc)
+        view = odometry_from_cdr(serialize_message(msg))
+        assert view.stamp_ns == stamp
+        assert np.array_equal(view.state(), odometry_to_state(msg))
+
+
+def test_odometry_from_cdr_reads_a_big_endian_frame_encoded_by_hand():
+    # header.stamp 12 s 345 ns, frame_id "pool", child_frame_id "base_link", pose
+    # (1.5, -0.25, 0) with the quaternion of yaw 0.5, twist (0.125, 0, 0 | 0, 0, -0.0625)
+    body = struct.pack(">iI", 12, 345)
+    body += struct.pack(">I", 5) + b"pool\x00" + b"\x00" * 3
+    body += struct.pack(">I", 10) + b"base_link\x00"
+    body += b"\x00" * ((-len(body)) % 8)
+    q = (0.0, 0.0, math.sin(0.25), math.cos(0.25))
+    body += struct.pack(">7d", 1.5, -0.25, 0.0, *q) + struct.pack(">36d", *range(36))
+    body += struct.pack(">6d", 0.125, 0.0, 0.0, 0.0, 0.0, -0.0625) + struct.pack(">36d",
+                                                                                  *[0.0] * 36)
+    view = odometry_from_cdr(b"\x00\x00\x00\x00" + body)
+    assert view.stamp_ns == 12 * 10**9 + 345
+    np.testing.assert_allclose(view.state(), [1.5, -0.25, 0.5, 0.125, -0.0625], rtol=0,
+                               atol=1e-15)
+
+
+def test_bad_input_is_refused():
+    raw = odometry_cdr(10**9, np.zeros(5))
+    for bad in (raw[:-8], raw[:20], b"\x01\x01\x00\x00" + raw[4:], b""):
+        with pytest.raises(ValueError):
+            odometry_from_cdr(bad)
+    with pytest.raises(ValueError, match="state"):
+        odometry_cdr(0, [0.0, math.nan, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="state"):
+        odometry_cdr(0, np.zeros(4))
+    with pytest.raises(ValueError, match="pose covariance must be finite"):
+        odometry_cdr(0, np.zeros(5), pose_covariance=np.diag([1.0, math.inf, 1.0]))
+    with pytest.raises(ValueError, match="stamp"):
+        odometry_cdr(-1, np.zeros(5))
+    # a zero quaternion is not a rotation: the reader gives the fields, the state refuses
+    msg = make_odometry(0, np.zeros(5))
+    msg.pose.pose.orientation.w = 0.0
+    view = odometry_from_cdr(serialize_message(msg))
+    with pytest.raises(ValueError, match="not a rotation"):
+        view.state()
