@@ -6,6 +6,8 @@
 * odometry_from_cdr reads rclpy's serialization to exactly odometry_to_state's numbers, and a
   big-endian frame written field by field here to the numbers put in.
 * Truncated or foreign bytes, non-finite input and a non-rotation are refused.
+* wrench_stamped_cdr / wrench_from_cdr likewise against rclpy (NaN passes through: the
+  driver refuses it).
 """
 
 from __future__ import annotations
@@ -101,3 +103,30 @@ def test_bad_input_is_refused():
     view = odometry_from_cdr(serialize_message(msg))
     with pytest.raises(ValueError, match="not a rotation"):
         view.state()
+
+
+def test_wrench_stamped_cdr_against_rclpy():
+    from geometry_msgs.msg import WrenchStamped
+
+    from bsr_ros.cdr import wrench_from_cdr, wrench_stamped_cdr
+
+    for stamp, fu, fr in ((0, 0.0, 0.0), (1_234_567_890_123, -2.75, 0.0859), (7, math.nan, 1.0)):
+        msg = deserialize_message(wrench_stamped_cdr(stamp, fu, fr), WrenchStamped)
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp, 10**9)
+        assert msg.header.frame_id == "base_link"
+        f, t = msg.wrench.force, msg.wrench.torque
+        got = (f.x, f.y, f.z, t.x, t.y, t.z)
+        want = (fu, 0.0, 0.0, 0.0, 0.0, fr)
+        assert all(a == b or (math.isnan(a) and math.isnan(b))
+                   for a, b in zip(got, want, strict=True))
+        # rclpy's serialization reads back to the six components and the stamp
+        ref = WrenchStamped()
+        ref.header.stamp.sec, ref.header.stamp.nanosec = divmod(stamp, 10**9)
+        ref.header.frame_id = "a_longer_frame"
+        ref.wrench.force.x, ref.wrench.force.y, ref.wrench.force.z = 1.0, 2.0, 3.0
+        ref.wrench.torque.x, ref.wrench.torque.y, ref.wrench.torque.z = 4.0, 5.0, fr
+        assert wrench_from_cdr(serialize_message(ref)) == (stamp, (1.0, 2.0, 3.0, 4.0, 5.0, fr))
+    with pytest.raises(ValueError):
+        wrench_from_cdr(wrench_stamped_cdr(5, 1.0, 0.0)[:-1])
+    with pytest.raises(ValueError, match="stamp"):
+        wrench_stamped_cdr(-5, 1.0, 0.0)

@@ -74,7 +74,7 @@ from bsr_mpc.backstepping import BACKSTEPPING_PARAMS, BacksteppingSettings
 from bsr_mpc.mpc import MPC_PARAMS, MpcSettings
 from bsr_mpc.trajectories import Trajectory
 from bsr_mpc.trajectory_node import reference_from_cdr
-from bsr_ros.cdr import OdometryView, odometry_from_cdr
+from bsr_ros.cdr import OdometryView, odometry_from_cdr, wrench_stamped_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -218,13 +218,12 @@ class ControllerNode(Node):
                                       throttle_duration_sec=1.0)
             return
         stamp_ns = odom.stamp_ns
-        stamp = ns_to_stamp(stamp_ns)
         if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
             if stamp_ns == self._last_stamp_ns and self._last_wrench is not None:
                 # the same measurement again (the lockstep simulator republishes its first
                 # one until answered): repeat the answer, do not step the controller again
                 self.counts["repeated_stamp"] += 1
-                self._publish_wrench(stamp, *self._last_wrench)
+                self._publish_wrench(stamp_ns, *self._last_wrench)
             else:
                 self.counts["ignored_old_stamp"] += 1
             return
@@ -241,7 +240,7 @@ class ControllerNode(Node):
         else:
             self._zeroed = False
         self._last_wrench = (float(tau[0]), float(tau[1]))
-        self._publish_wrench(stamp, *self._last_wrench)
+        self._publish_wrench(stamp_ns, *self._last_wrench)
         self.state = message
         if level != "OK":
             self._last_fault = message
@@ -254,7 +253,7 @@ class ControllerNode(Node):
             if pred.ndim == 2 and pred.shape[0] > 0 and self._pub_pred.get_subscription_count():
                 T_ns = round(self.model.T * _NS)
                 stamps = [ns_to_stamp(stamp_ns + (k + 1) * T_ns) for k in range(pred.shape[0])]
-                self._pub_pred.publish(make_path(stamp, pred[:, :3],
+                self._pub_pred.publish(make_path(ns_to_stamp(stamp_ns), pred[:, :3],
                                                  frame_id="pool", stamps=stamps))
         self._publish_step_diagnostics(stamp_ns, info, level, message)
 
@@ -289,13 +288,10 @@ class ControllerNode(Node):
         return tau, info, "OK", "tracking"
 
     # ------------------------------------------------------------------ outputs
-    def _publish_wrench(self, stamp: Any, fu: float, fr: float) -> None:
-        w = WrenchStamped()
-        w.header.stamp = stamp
-        w.header.frame_id = "base_link"
-        w.wrench.force.x = fu
-        w.wrench.torque.z = fr
-        self._pub_wrench.publish(w)
+    def _publish_wrench(self, stamp_ns: int, fu: float, fr: float) -> None:
+        # serialized here (bsr_ros.cdr): the message object and rclpy's conversion of it
+        # took ~0.05 ms of the loop's critical path
+        self._pub_wrench.publish(wrench_stamped_cdr(stamp_ns, fu, fr))
 
     def _zero_command(self) -> None:
         """A zero wrench replaces the controller's output: restart it from zero input."""
@@ -316,7 +312,7 @@ class ControllerNode(Node):
             if not self._sim_time:
                 self._zero_command()
                 self._last_wrench = (0.0, 0.0)
-            self._publish_wrench(ns_to_stamp(self._last_stamp_ns), 0.0, 0.0)
+            self._publish_wrench(self._last_stamp_ns, 0.0, 0.0)
             self.state = self._last_fault = reason
             self._publish_diagnostics()
 

@@ -6,8 +6,9 @@ aligned to its own size counted from the end of that header; a string is a ``uin
 (with the terminating NUL) and its bytes.
 
 Building a ``nav_msgs/Odometry`` in Python and letting rclpy convert it cost about 0.2 ms
-on this project's 2-core machine, and deserializing one into Python objects another 0.13 ms;
-both sit on the loop's critical path (the localization's ``odom`` to the controller). The
+on this project's 2-core machine, and deserializing one into Python objects another 0.13 ms
+(a ``WrenchStamped``: 0.05 and 0.07 ms); both sit on the loop's critical path (the
+localization's ``odom`` to the controller, its ``cmd/wrench`` to the thruster driver). The
 functions here do the same in a few microseconds. :func:`odometry_cdr` writes what
 ``rclpy.serialization.serialize_message`` would (padding bytes zero), :func:`odometry_from_cdr`
 reads the stamp and the planar state back; the tests check both against rclpy's own
@@ -25,7 +26,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from .convert import _cov6, quaternion_to_yaw
 
-__all__ = ["CdrReader", "OdometryView", "odometry_cdr", "odometry_from_cdr"]
+__all__ = ["CdrReader", "OdometryView", "odometry_cdr", "odometry_from_cdr", "wrench_from_cdr",
+           "wrench_stamped_cdr"]
 
 _NS = 1_000_000_000
 _LE_HEADER = b"\x00\x01\x00\x00"
@@ -181,3 +183,40 @@ def odometry_from_cdr(raw: bytes) -> OdometryView:
     lin_x, _, _, _, _, ang_z = rd.doubles(6)
     rd.doubles(36)  # twist.covariance: only that the message is whole
     return OdometryView(stamp, px, py, (qx, qy, qz, qw), lin_x, ang_z)
+
+
+_WRENCH_DOUBLES = struct.Struct("<6d")
+
+
+def wrench_stamped_cdr(stamp_ns: int, fu: float, fr: float,
+                       frame_id: str = "base_link") -> bytes:
+    """A serialized (little-endian plain CDR) ``geometry_msgs/WrenchStamped`` of the planar
+    wrench: ``force = (fu, 0, 0)`` [N], ``torque = (0, 0, fr)`` [N*m] in ``frame_id``.
+
+    Raises
+    ------
+    ValueError
+        A negative stamp (the values are written as given, NaN included: the driver is the
+        one that refuses a non-finite wrench).
+    """
+    stamp_ns = int(stamp_ns)
+    if stamp_ns < 0:
+        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
+    head = _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS) + _string(frame_id, 8)
+    head += b"\x00" * ((-len(head)) % 8)
+    return _LE_HEADER + head + _WRENCH_DOUBLES.pack(float(fu), 0.0, 0.0, 0.0, 0.0, float(fr))
+
+
+def wrench_from_cdr(raw: bytes) -> tuple[int, tuple[float, ...]]:
+    """Stamp [ns] and the six components ``(fx, fy, fz, tx, ty, tz)`` of a serialized
+    ``geometry_msgs/WrenchStamped`` (plain CDR, either byte order).
+
+    Raises
+    ------
+    ValueError
+        Not plain CDR, or truncated.
+    """
+    rd = CdrReader(raw, "serialized wrench")
+    stamp = rd.stamp_ns()
+    rd.skip_string()  # header.frame_id
+    return stamp, rd.doubles(6)

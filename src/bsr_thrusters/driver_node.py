@@ -62,7 +62,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import MultiArrayDimension, UInt16MultiArray
 
 from bsr_model.config import ConfigError, Param, validate
-from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, stamp_to_ns, to_stamp
+from bsr_ros.cdr import wrench_from_cdr
+from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, to_stamp
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
 from bsr_ros.qos import command_qos, diagnostics_qos
@@ -76,8 +77,7 @@ try:  # the serial backend is optional in a build
 except ImportError:  # pragma: no cover - depends on the build
     _serial_link = None  # type: ignore[assignment]
 
-__all__ = ["DRIVER_PARAMS", "NODE_NAME", "DriverNode", "DriverSettings", "main",
-           "wrench_from_msg"]
+__all__ = ["DRIVER_PARAMS", "NODE_NAME", "DriverNode", "DriverSettings", "main"]
 
 NODE_NAME = "thruster_driver"
 
@@ -134,16 +134,6 @@ class DriverSettings:
         return cls(**{k.split(".", 1)[1]: v for k, v in c.items()})
 
 
-def wrench_from_msg(msg: Any) -> tuple[float, float] | None:
-    """``(Fu [N], Fr [N*m])`` of a ``geometry_msgs/WrenchStamped``; ``None`` if any of its six
-    components is not finite (a corrupt command)."""
-    f, t = msg.wrench.force, msg.wrench.torque
-    comps = (f.x, f.y, f.z, t.x, t.y, t.z)
-    if not all(math.isfinite(float(c)) for c in comps):
-        return None
-    return float(f.x), float(t.z)
-
-
 class DriverNode(Node):
     """The ``thruster_driver`` node (see the module docstring)."""
 
@@ -182,8 +172,10 @@ class DriverNode(Node):
                                                   command_qos())
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos())
+        # serialized (bsr_ros.cdr reads stamp and components): rclpy's deserialization into
+        # message objects took ~0.07 ms of the loop's critical path
         self._sub_wrench = self.create_subscription(WrenchStamped, "cmd/wrench",
-                                                    self._on_wrench, command_qos())
+                                                    self._on_wrench, command_qos(), raw=True)
         self._wrench_topic = self._sub_wrench.topic_name  # resolved, e.g. /bsr/cmd/wrench
 
         # state
@@ -319,9 +311,18 @@ class DriverNode(Node):
                 f"controller may command the thrusters); thrusters neutral")
 
     # ------------------------------------------------------------------ callbacks
-    def _on_wrench(self, msg: WrenchStamped) -> None:
-        stamp = msg.header.stamp
-        self._last_stamp_ns = max(self._last_stamp_ns or 0, stamp_to_ns(stamp))
+    def _on_wrench(self, raw: bytes) -> None:
+        try:
+            stamp_ns, comps = wrench_from_cdr(raw)
+        except ValueError as exc:  # unreadable: as a corrupt command, but with no stamp
+            self.rejected += 1
+            self._cmd_at = None
+            self.get_logger().warning(f"unreadable wrench ({exc}): thrusters neutral",
+                                      throttle_duration_sec=2.0)
+            self._go_neutral(self._latest_stamp(), "neutral: unreadable wrench")
+            return
+        stamp = to_stamp(stamp_ns)
+        self._last_stamp_ns = max(self._last_stamp_ns or 0, stamp_ns)
         if self._check_publishers():
             # answered with neutral, stamped like the refused wrench (lockstep still steps)
             self.refused_conflict += 1
@@ -331,17 +332,16 @@ class DriverNode(Node):
             self._pulses = self.pwm.neutral()
             self._emit(stamp, self._thrusts, self._pulses, np.zeros(2))
             return
-        w = wrench_from_msg(msg)
-        if w is None:
+        if not all(math.isfinite(c) for c in comps):
             self.rejected += 1
             self._cmd_at = None
-            f, t = msg.wrench.force, msg.wrench.torque
+            fx, fy, fz, tx, ty, tz = comps
             self.get_logger().warning(
-                f"non-finite wrench (force {f.x}, {f.y}, {f.z}; torque {t.x}, {t.y}, {t.z}): "
+                f"non-finite wrench (force {fx}, {fy}, {fz}; torque {tx}, {ty}, {tz}): "
                 f"thrusters neutral", throttle_duration_sec=2.0)
             self._go_neutral(stamp, "neutral: non-finite wrench")
             return
-        alloc = self.allocator.allocate(w)
+        alloc = self.allocator.allocate((comps[0], comps[5]))
         self.commands += 1
         if not alloc.exact:
             self.not_exact += 1
