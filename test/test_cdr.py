@@ -6,8 +6,8 @@
 * odometry_from_cdr reads rclpy's serialization to exactly odometry_to_state's numbers, and a
   big-endian frame written field by field here to the numbers put in.
 * Truncated or foreign bytes, non-finite input and a non-rotation are refused.
-* wrench_stamped_cdr / wrench_from_cdr likewise against rclpy (NaN passes through: the
-  driver refuses it).
+* wrench_stamped_cdr / wrench_from_cdr and the joint-state pair likewise against rclpy (NaN
+  passes through: the driver and the simulator refuse it).
 """
 
 from __future__ import annotations
@@ -130,3 +130,31 @@ def test_wrench_stamped_cdr_against_rclpy():
         wrench_from_cdr(wrench_stamped_cdr(5, 1.0, 0.0)[:-1])
     with pytest.raises(ValueError, match="stamp"):
         wrench_stamped_cdr(-5, 1.0, 0.0)
+
+
+def test_joint_state_cdr_against_rclpy():
+    from sensor_msgs.msg import JointState
+
+    from bsr_ros.cdr import joint_state_cdr, joint_state_from_cdr
+
+    names = ("thruster_1", "thruster_2", "thruster_3", "t4")
+    for stamp, effort in ((0, [0.0] * 4), (98_765_432_101, [1.5, -3.0, 0.25, math.inf])):
+        msg = deserialize_message(joint_state_cdr(stamp, names, effort), JointState)
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp, 10**9)
+        assert msg.header.frame_id == "base_link" and tuple(msg.name) == names
+        assert list(msg.position) == [] and list(msg.velocity) == []
+        assert list(msg.effort) == effort
+    # rclpy's serialization with positions and velocities reads back to names and efforts
+    ref = JointState()
+    ref.header.stamp.sec, ref.header.stamp.nanosec = 3, 4
+    ref.header.frame_id = "x"
+    ref.name = ["a", "bb", "ccc"]
+    ref.position = [1.0, 2.0, 3.0]
+    ref.velocity = [4.0]
+    ref.effort = [0.5, -0.5, 7.0]
+    assert joint_state_from_cdr(serialize_message(ref)) == (3 * 10**9 + 4, ["a", "bb", "ccc"],
+                                                            [0.5, -0.5, 7.0])
+    with pytest.raises(ValueError):
+        joint_state_from_cdr(serialize_message(ref)[:-3])
+    with pytest.raises(ValueError, match="3 names but 2 efforts"):
+        joint_state_cdr(0, ["a", "b", "c"], [1.0, 2.0])

@@ -26,8 +26,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from .convert import _cov6, quaternion_to_yaw
 
-__all__ = ["CdrReader", "OdometryView", "odometry_cdr", "odometry_from_cdr", "wrench_from_cdr",
-           "wrench_stamped_cdr"]
+__all__ = ["CdrReader", "OdometryView", "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr",
+           "odometry_from_cdr", "wrench_from_cdr", "wrench_stamped_cdr"]
 
 _NS = 1_000_000_000
 _LE_HEADER = b"\x00\x01\x00\x00"
@@ -87,6 +87,18 @@ class CdrReader:
         """A ``builtin_interfaces/Time`` as integer nanoseconds."""
         sec, nsec = self.take("iI", 8, 4)
         return sec * _NS + nsec
+
+    def string(self) -> str:
+        """A string (UTF-8, without its NUL)."""
+        n = self.count(1)
+        if n < 1:
+            raise ValueError(f"{self.what}: string without its terminating NUL")
+        data = self.b[self.o:self.o + n - 1]
+        self.o += n
+        try:
+            return data.decode()
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{self.what}: string is not UTF-8 ({exc})") from None
 
     def skip_string(self) -> None:
         """Step over a string."""
@@ -220,3 +232,49 @@ def wrench_from_cdr(raw: bytes) -> tuple[int, tuple[float, ...]]:
     stamp = rd.stamp_ns()
     rd.skip_string()  # header.frame_id
     return stamp, rd.doubles(6)
+
+
+def joint_state_cdr(stamp_ns: int, names: tuple[str, ...] | list[str], effort: ArrayLike,
+                    frame_id: str = "base_link") -> bytes:
+    """A serialized (little-endian plain CDR) ``sensor_msgs/JointState`` with ``name`` and
+    ``effort`` only (``position`` and ``velocity`` empty), as the thruster driver publishes
+    ``thrusters/command`` (effort = thrust [N] per thruster).
+
+    Raises
+    ------
+    ValueError
+        A negative stamp, or as many efforts as names not given.
+    """
+    stamp_ns = int(stamp_ns)
+    if stamp_ns < 0:
+        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
+    eff = [float(v) for v in np.asarray(effort, dtype=float).reshape(-1)]
+    if len(eff) != len(names):
+        raise ValueError(f"{len(names)} names but {len(eff)} efforts")
+    out = _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS) + _string(frame_id, 8)
+    out += struct.pack("<I", len(names))
+    for n in names:
+        out += _string(n, len(out))
+    out += struct.pack("<II", 0, 0)  # position, velocity: empty
+    out += struct.pack("<I", len(eff))
+    out += b"\x00" * ((-len(out)) % 8)
+    return _LE_HEADER + out + struct.pack(f"<{len(eff)}d", *eff)
+
+
+def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
+    """Stamp [ns], ``name`` and ``effort`` of a serialized ``sensor_msgs/JointState`` (plain
+    CDR, either byte order; ``position`` and ``velocity`` are stepped over).
+
+    Raises
+    ------
+    ValueError
+        Not plain CDR, truncated, or a name that is not UTF-8.
+    """
+    rd = CdrReader(raw, "serialized joint state")
+    stamp = rd.stamp_ns()
+    rd.skip_string()  # header.frame_id
+    names = [rd.string() for _ in range(rd.count(4))]
+    for _ in range(2):  # position, velocity
+        rd.doubles(rd.count(8))
+    effort = list(rd.doubles(rd.count(8)))
+    return stamp, names, effort

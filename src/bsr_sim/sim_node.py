@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import array
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -50,7 +50,7 @@ from sensor_msgs.msg import CameraInfo, Image, Imu, JointState
 from bsr_model.config import ConfigError, Param
 from bsr_model.dynamics import ModelDivergence
 from bsr_model.params import MODEL_PARAMS, ModelParams
-from bsr_ros.cdr import odometry_cdr
+from bsr_ros.cdr import joint_state_from_cdr, odometry_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -72,16 +72,18 @@ NODE_NAME = "simulator"
 _VAR_FLOOR = 1e-9
 
 
-def parse_thruster_command(msg: Any, names: tuple[str, ...]) -> np.ndarray:
-    """Thrusts [N] in ``names`` order from a ``sensor_msgs/JointState``.
+def parse_thruster_command(got: Sequence[str], effort: Sequence[float],
+                           names: tuple[str, ...]) -> np.ndarray:
+    """Thrusts [N] in ``names`` order from a ``sensor_msgs/JointState``'s ``name`` and
+    ``effort``.
 
     Raises
     ------
     ValueError
         Names missing or duplicated, efforts missing or not finite.
     """
-    got = list(msg.name)
-    effort = list(msg.effort)
+    got = list(got)
+    effort = list(effort)
     if len(got) != len(effort):
         raise ValueError(f"{len(got)} names but {len(effort)} efforts")
     if len(set(got)) != len(got):
@@ -230,8 +232,10 @@ class SimNode(Node):
                                                diagnostics_qos())
         self._pub_clock = (self.create_publisher(ClockMsg, "/clock", clock_qos())
                            if self._lockstep else None)
+        # serialized (bsr_ros.cdr reads stamp, names and efforts off the bytes: rclpy's
+        # deserialization into message objects took ~0.05 ms of the loop's critical path)
         self.create_subscription(JointState, "thrusters/command", self._on_command,
-                                 command_qos())
+                                 command_qos(), raw=True)
 
         # counters (diagnostics)
         self.answered = 0
@@ -373,9 +377,10 @@ class SimNode(Node):
         else:
             self._tick_timer.cancel()
 
-    def _on_command(self, msg: Any) -> None:
+    def _on_command(self, raw: bytes) -> None:
         try:
-            thrusts = parse_thruster_command(msg, self.geometry.names)
+            stamp_ns, got, effort = joint_state_from_cdr(raw)
+            thrusts = parse_thruster_command(got, effort, self.geometry.names)
         except ValueError as exc:
             self.rejected += 1
             self._last_reject = str(exc)
@@ -389,7 +394,6 @@ class SimNode(Node):
             if self._camera_on:
                 self._camera.prepare_next()  # (at most once per frame)
             return
-        stamp_ns = stamp_to_ns(msg.header.stamp)
         awaited = self.sim.k * self._period_ns
         if stamp_ns < awaited:
             self.stale += 1

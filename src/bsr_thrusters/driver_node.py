@@ -62,8 +62,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import MultiArrayDimension, UInt16MultiArray
 
 from bsr_model.config import ConfigError, Param, validate
-from bsr_ros.cdr import wrench_from_cdr
-from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, to_stamp
+from bsr_ros.cdr import joint_state_cdr, wrench_from_cdr
+from bsr_ros.convert import (
+    make_diagnostic_array,
+    make_diagnostic_status,
+    stamp_to_ns,
+    to_stamp,
+)
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
 from bsr_ros.qos import command_qos, diagnostics_qos
@@ -209,11 +214,9 @@ class DriverNode(Node):
     # ------------------------------------------------------------------ output
     def _emit(self, stamp: Any, thrusts: np.ndarray, pulses: np.ndarray,
               wrench: np.ndarray) -> None:
-        cmd = JointState()
-        cmd.header.stamp = stamp
-        cmd.header.frame_id = "base_link"
-        cmd.name = list(self.geometry.names)
-        cmd.effort = [float(t) for t in thrusts]
+        # serialized here (bsr_ros.cdr): the message object and rclpy's conversion of it
+        # took ~0.04 ms of the loop's critical path
+        cmd = joint_state_cdr(stamp_to_ns(stamp), self.geometry.names, thrusts)
         self._send_link(pulses, thrusts)
         self._pub_cmd.publish(cmd)
         # pwm and the applied wrench only to a listener (recorders, the localization's
