@@ -401,3 +401,21 @@ def test_lockstep_first_step_waits_for_the_settle_time(ros_domain, node_procs, t
     assert first_step[0] >= ready + settle - 0.05, first_step[0] - ready
     waited = float(re.search(r"first command after ([\d.]+) s", proc.output()).group(1))
     assert settle <= waited <= settle + 1.0, waited
+
+
+def test_thruster_command_parsing_maps_names_and_refuses_bad_commands():
+    """The simulator's reading of thrusters/command: efforts by name in the geometry's
+    order, whatever order they come in; bad commands are refused naming the problem."""
+    from bsr_ros.cdr import joint_state_cdr, joint_state_from_cdr
+    from bsr_sim.sim_node import parse_thruster_command
+
+    names = ("thruster_1", "thruster_2", "thruster_3", "thruster_4")
+    _, got, effort = joint_state_from_cdr(joint_state_cdr(
+        5, ("thruster_3", "thruster_1", "thruster_4", "thruster_2"), [3.0, 1.0, 4.0, 2.0]))
+    assert parse_thruster_command(got, effort, names).tolist() == [1.0, 2.0, 3.0, 4.0]
+    for g, e, what in ((names[:3], [0.0] * 3, "missing thruster"),
+                       (names + ("thruster_1",), [0.0] * 5, "duplicate names"),
+                       (names, [0.0] * 3, "4 names but 3 efforts"),
+                       (names, [0.0, math.nan, 0.0, 0.0], "non-finite thrust")):
+        with pytest.raises(ValueError, match=what):
+            parse_thruster_command(g, e, names)
