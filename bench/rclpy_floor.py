@@ -78,6 +78,20 @@ def _origin(hops: int, rounds: int, image: bool, seconds: float) -> np.ndarray:
             raise SystemExit("bench/rclpy_floor.py: the ring did not connect within 30 s")
         rclpy.spin_once(node, timeout_sec=0.05)
     payload = bytes(IMAGE_BYTES) if image else b""
+    # the origin's own links are matched, the relays' links to each other may not be yet (a
+    # message sent before is lost: volatile QoS): probe until one comes all the way round,
+    # then let stragglers drain
+    probe = Image()
+    while not back:
+        if time.monotonic() > deadline:
+            raise SystemExit("bench/rclpy_floor.py: no message came round the ring within 30 s")
+        pub.publish(probe)
+        for _ in range(4):
+            rclpy.spin_once(node, timeout_sec=0.05)
+    drain = time.monotonic() + 0.5
+    while time.monotonic() < drain:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    back.clear()
     rtt = []
     end = time.monotonic() + seconds
     for k in range(rounds + 20):
