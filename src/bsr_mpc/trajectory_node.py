@@ -312,8 +312,7 @@ def reference_from_cdr(raw: bytes) -> tuple[int, SampledTrajectory]:
         refuses.
     """
     r = CdrReader(raw, "serialized reference")
-    start_ns = r.stamp_ns()
-    r.skip_string()  # header.frame_id
+    start_ns = r.header()
     for _ in range(r.count(4)):  # joint_names
         r.skip_string()
     n = r.count(8)

@@ -100,6 +100,12 @@ class CdrReader:
         except UnicodeDecodeError as exc:
             raise ValueError(f"{self.what}: string is not UTF-8 ({exc})") from None
 
+    def header(self) -> int:
+        """A ``std_msgs/Header``: its stamp [ns] (the frame id is stepped over)."""
+        stamp = self.stamp_ns()
+        self.skip_string()
+        return stamp
+
     def skip_string(self) -> None:
         """Step over a string."""
         n = self.count(1)
@@ -111,6 +117,14 @@ def _string(s: str, offset: int) -> bytes:
     data = s.encode() + b"\x00"
     out = struct.pack("<I", len(data)) + data
     return out + b"\x00" * ((-(offset + len(out))) % 4)
+
+
+def _header(stamp_ns: int, frame_id: str) -> bytes:
+    """A ``std_msgs/Header`` at the start of the body (stamp, frame id, padded to 4)."""
+    stamp_ns = int(stamp_ns)
+    if stamp_ns < 0:
+        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
+    return _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS) + _string(frame_id, 8)
 
 
 def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | None = None,
@@ -144,11 +158,7 @@ def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | N
     x, y, th, u, r = values
     pc = _cov6(pose_covariance, (0, 1, 5), "pose")
     tc = _cov6(twist_covariance, (0, 5), "twist")
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
-    head = _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS)
-    head += _string(frame_id, len(head))
+    head = _header(stamp_ns, frame_id)
     head += _string(child_frame_id, len(head))
     head += b"\x00" * ((-len(head)) % 8)
     h = 0.5 * th
@@ -187,8 +197,7 @@ def odometry_from_cdr(raw: bytes) -> OdometryView:
         Not plain CDR, or truncated.
     """
     rd = CdrReader(raw, "serialized odometry")
-    stamp = rd.stamp_ns()
-    rd.skip_string()  # header.frame_id
+    stamp = rd.header()
     rd.skip_string()  # child_frame_id
     px, py, _pz, qx, qy, qz, qw = rd.doubles(7)
     rd.doubles(36)
@@ -211,10 +220,7 @@ def wrench_stamped_cdr(stamp_ns: int, fu: float, fr: float,
         A negative stamp (the values are written as given, NaN included: the driver is the
         one that refuses a non-finite wrench).
     """
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
-    head = _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS) + _string(frame_id, 8)
+    head = _header(stamp_ns, frame_id)
     head += b"\x00" * ((-len(head)) % 8)
     return _LE_HEADER + head + _WRENCH_DOUBLES.pack(float(fu), 0.0, 0.0, 0.0, 0.0, float(fr))
 
@@ -229,8 +235,7 @@ def wrench_from_cdr(raw: bytes) -> tuple[int, tuple[float, ...]]:
         Not plain CDR, or truncated.
     """
     rd = CdrReader(raw, "serialized wrench")
-    stamp = rd.stamp_ns()
-    rd.skip_string()  # header.frame_id
+    stamp = rd.header()
     return stamp, rd.doubles(6)
 
 
@@ -245,13 +250,10 @@ def joint_state_cdr(stamp_ns: int, names: tuple[str, ...] | list[str], effort: A
     ValueError
         A negative stamp, or as many efforts as names not given.
     """
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
     eff = [float(v) for v in np.asarray(effort, dtype=float).reshape(-1)]
     if len(eff) != len(names):
         raise ValueError(f"{len(names)} names but {len(eff)} efforts")
-    out = _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS) + _string(frame_id, 8)
+    out = _header(stamp_ns, frame_id)
     out += struct.pack("<I", len(names))
     for n in names:
         out += _string(n, len(out))
@@ -271,8 +273,7 @@ def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
         Not plain CDR, truncated, or a name that is not UTF-8.
     """
     rd = CdrReader(raw, "serialized joint state")
-    stamp = rd.stamp_ns()
-    rd.skip_string()  # header.frame_id
+    stamp = rd.header()
     names = [rd.string() for _ in range(rd.count(4))]
     for _ in range(2):  # position, velocity
         rd.doubles(rd.count(8))
