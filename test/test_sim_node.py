@@ -396,9 +396,12 @@ def test_lockstep_first_step_waits_for_the_settle_time(ros_domain, node_procs, t
         client.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == 5 * T_NS for m in gts),
                         timeout=30.0, what="the last step's ground truth", check_procs=False)
         assert proc.wait(timeout=20.0) == 0
-    # t_0 was answered well before the settle time was over, and the step waited for it
+    # t_0 was answered well before the settle time was over, and the step waited for it.
+    # The settle time runs from the node's construction, which precedes the ready line this
+    # test sees by the rest of its set-up and the line's polling (57 ms once here, when 50 ms
+    # was allowed): 0.3 s allowed; without the settle the step would follow the first answer
     assert answered_t0 and answered_t0[0] < ready + settle - 1.0, (answered_t0[:3], ready)
-    assert first_step[0] >= ready + settle - 0.05, first_step[0] - ready
+    assert first_step[0] >= ready + settle - 0.3, first_step[0] - ready
     waited = float(re.search(r"first command after ([\d.]+) s", proc.output()).group(1))
     assert settle <= waited <= settle + 1.0, waited
 
