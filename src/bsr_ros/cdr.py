@@ -24,7 +24,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .convert import _cov6, quaternion_to_yaw
+from .convert import _cov6, _finite_state, quaternion_to_yaw
 
 __all__ = ["CdrReader", "OdometryView", "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr",
            "odometry_from_cdr", "wrench_from_cdr", "wrench_stamped_cdr"]
@@ -151,11 +151,7 @@ def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | N
     ValueError
         Non-finite state or covariance, wrong shapes, a negative stamp.
     """
-    s = np.asarray(state, dtype=float)
-    values = s.tolist() if s.shape == (5,) else []
-    if len(values) != 5 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"state must be 5 finite numbers [x, y, theta, u, r], got {state!r}")
-    x, y, th, u, r = values
+    x, y, th, u, r = _finite_state(state)
     pc = _cov6(pose_covariance, (0, 1, 5), "pose")
     tc = _cov6(twist_covariance, (0, 5), "twist")
     head = _header(stamp_ns, frame_id)

@@ -164,6 +164,15 @@ def _cov6(cov: ArrayLike | None, planar_idx: tuple[int, ...], what: str) -> np.n
     return out
 
 
+def _finite_state(state: ArrayLike) -> list[float]:
+    """``state`` as five finite floats ``[x, y, theta, u, r]``, or ValueError."""
+    s = np.asarray(state, dtype=float)
+    values = s.tolist() if s.shape == (5,) else []
+    if len(values) != 5 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"state must be 5 finite numbers [x, y, theta, u, r], got {state!r}")
+    return values
+
+
 def make_odometry(
     stamp: Any,
     state: ArrayLike,
@@ -187,11 +196,7 @@ def make_odometry(
     """
     from nav_msgs.msg import Odometry
 
-    s = np.asarray(state, dtype=float)
-    values = s.tolist() if s.shape == (5,) else []
-    if len(values) != 5 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"state must be 5 finite numbers [x, y, theta, u, r], got {state!r}")
-    x, y, theta, u, r = values
+    x, y, theta, u, r = _finite_state(state)
     msg = Odometry()
     msg.header.stamp = to_stamp(stamp)
     msg.header.frame_id = frame_id
