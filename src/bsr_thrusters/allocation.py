@@ -180,9 +180,9 @@ class Allocator:
             If ``wrench`` is not two finite numbers.
         """
         w = _as_wrench(wrench)
-        t = self._unsaturated(w)
-        if t is not None:  # the common case (the MPC's box never saturates a thruster)
-            return Allocation(thrusts=t, wrench=self._E @ t, requested=w, exact=True)
+        fast = self._unsaturated(w)
+        if fast is not None:  # the common case (the MPC's box never saturates a thruster)
+            return fast
         exact = self.achievable(w)
         target = w if exact else self._target(w)
         t = self._solve(target)
@@ -230,15 +230,18 @@ class Allocator:
         fu = min(max(float(w[0]), lo), hi)
         return np.array([fu, fr])
 
-    def _unsaturated(self, w: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        """The minimum-norm solution of ``E T = w`` when it lies strictly inside every limit
-        (else None). It is then the solution of (1): no feasible ``T`` has a smaller norm,
-        and the enumeration would pick it too (pattern 0, every thruster free)."""
+    def _unsaturated(self, w: NDArray[np.float64]) -> Allocation | None:
+        """The allocation by the minimum-norm solution of ``E T = w`` when that lies strictly
+        inside every limit (else None). It is then the solution of (1): no feasible ``T`` has
+        a smaller norm, and the enumeration would pick it too (pattern 0, every thruster
+        free)."""
         t = self._M[0] @ w
-        if np.all((t > self._lo) & (t < self._hi)) and \
-                np.abs(self._E @ t - w).max() <= 1e-9 * (1.0 + np.abs(w).max()):
-            return t + 0.0  # no -0.0
-        return None
+        if not np.all((t > self._lo) & (t < self._hi)):
+            return None
+        applied = self._E @ t
+        if np.abs(applied - w).max() > 1e-9 * (1.0 + np.abs(w).max()):
+            return None
+        return Allocation(thrusts=t + 0.0, wrench=applied, requested=w, exact=True)  # no -0.0
 
     def _solve(self, w: NDArray[np.float64]) -> NDArray[np.float64]:
         T = np.einsum("kij,kj->ki", self._M, w - self._c) + self._b      # (m, n)
