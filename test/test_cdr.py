@@ -158,3 +158,99 @@ def test_joint_state_cdr_against_rclpy():
         joint_state_from_cdr(serialize_message(ref)[:-3])
     with pytest.raises(ValueError, match="3 names but 2 efforts"):
         joint_state_cdr(0, ["a", "b", "c"], [1.0, 2.0])
+
+
+def test_pose_with_covariance_stamped_cdr_against_rclpy():
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    from bsr_ros.cdr import pose_with_covariance_stamped_cdr
+    from bsr_ros.convert import quaternion_msg
+
+    for k in range(12):
+        stamp = k * 123_456_789_011 + 7
+        x, y, yaw = RNG.normal(size=3) * [2.0, 1.0, 3.0]
+        a = RNG.normal(size=(3, 3))
+        cov = a @ a.T if k % 3 else None
+        want = PoseWithCovarianceStamped()
+        want.header.stamp.sec, want.header.stamp.nanosec = divmod(stamp, 10**9)
+        want.header.frame_id = "pool"
+        want.pose.pose.position.x, want.pose.pose.position.y = float(x), float(y)
+        want.pose.pose.position.z = 0.4
+        want.pose.pose.orientation = quaternion_msg(yaw)
+        full = np.zeros((6, 6))
+        if cov is not None:
+            full[np.ix_((0, 1, 5), (0, 1, 5))] = cov
+        want.pose.covariance = full.ravel()
+        raw = pose_with_covariance_stamped_cdr(stamp, x, y, 0.4, yaw, cov)
+        assert deserialize_message(raw, PoseWithCovarianceStamped) == want
+        assert len(raw) == len(serialize_message(want))
+    with pytest.raises(ValueError, match="finite"):
+        pose_with_covariance_stamped_cdr(0, float("nan"), 0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="stamp"):
+        pose_with_covariance_stamped_cdr(-1, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_diagnostic_array_cdr_against_rclpy():
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from bsr_ros.cdr import diagnostic_array_cdr
+    from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status
+
+    # strings of every length mod 4 (the alignment before each length field), a non-ASCII
+    # one, floats, ints, booleans, an empty status list and a status without values
+    values = {"stamp_ns": 123_456_789, "controller": "improved", "fu_n": repr(0.1 + 0.2),
+              "slack": 1.0 / 3.0, "iterations": 25, "clipped": False, "ok": True, "e": "",
+              "abc": "x" * 3, "täst": "µ", "compute_ms": 1.234567891}
+    cases = [
+        [("/bsr/controller", "OK", "tracking", "bsr_mpc", values)],
+        [("/bsr/a", "WARN", "", "", {}), ("b", 2, "msg of seven", "hw", {"k": 1.5})],
+        [],
+    ]
+    for i, statuses in enumerate(cases):
+        stamp = 10**9 * i + 999
+        want = make_diagnostic_array(stamp, [make_diagnostic_status(n, lv, m, v, hardware_id=h)
+                                             for n, lv, m, h, v in statuses])
+        raw = diagnostic_array_cdr(stamp, statuses)
+        assert deserialize_message(raw, DiagnosticArray) == want
+        ref = serialize_message(want)
+        assert len(raw) == len(ref)
+    # a frame encoded by hand: one status, level WARN, name "n", message "", hardware "h",
+    # one value "k" = "v"
+    body = (struct.pack("<iI", 1, 2) + struct.pack("<I", 1) + b"\x00" + b"\x00" * 3  # frame ""
+            + struct.pack("<I", 1)                                                 # 1 status
+            + b"\x01" + b"\x00" * 3 + struct.pack("<I", 2) + b"n\x00"              # level, name
+            + b"\x00" * 2 + struct.pack("<I", 1) + b"\x00"                          # message ""
+            + b"\x00" * 3 + struct.pack("<I", 2) + b"h\x00"                         # hardware_id
+            + b"\x00" * 2 + struct.pack("<I", 1)                                    # 1 value
+            + struct.pack("<I", 2) + b"k\x00" + b"\x00" * 2 + struct.pack("<I", 2) + b"v\x00")
+    assert diagnostic_array_cdr(10**9 + 2, [("n", "WARN", "", "h", {"k": "v"})]) == (
+        b"\x00\x01\x00\x00" + body)
+    with pytest.raises(ValueError, match="level"):
+        diagnostic_array_cdr(0, [("n", "BAD", "", "", {})])
+
+
+def test_image_from_cdr_reads_rclpys_serialization_without_copying():
+    from sensor_msgs.msg import Image
+
+    from bsr_ros.cdr import image_from_cdr
+
+    for frame, enc, (h, w, ch) in (("camera", "mono8", (5, 7, 1)), ("cam_x", "bgr8", (3, 4, 3)),
+                                   ("", "rgb8", (1, 1, 3))):
+        msg = Image()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 42, 123
+        msg.header.frame_id = frame
+        msg.height, msg.width, msg.encoding, msg.is_bigendian = h, w, enc, 0
+        msg.step = w * ch + 2  # row padding
+        pixels = RNG.integers(0, 256, size=h * msg.step, dtype=np.uint8)
+        msg.data = pixels.tobytes()
+        raw = serialize_message(msg)
+        v = image_from_cdr(raw)
+        assert (v.stamp_ns, v.frame_id, v.height, v.width, v.encoding, v.is_bigendian,
+                v.step) == (42 * 10**9 + 123, frame, h, w, enc, 0, msg.step)
+        assert bytes(v.data) == pixels.tobytes()
+        arr = np.frombuffer(v.data, dtype=np.uint8)
+        assert not arr.flags.owndata and arr.base is not None  # a view of the bytes
+    with pytest.raises(ValueError, match="ends early|does not fit"):
+        image_from_cdr(raw[:-2])
+    with pytest.raises(ValueError, match="CDR"):
+        image_from_cdr(b"\x12\x34\x00\x00" + raw[4:])

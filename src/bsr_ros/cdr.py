@@ -17,17 +17,20 @@ serialization.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .convert import _cov6, _finite_state, quaternion_to_yaw
+from .convert import DIAG_LEVELS, _cov6, _finite_state, _fmt, quaternion_to_yaw, yaw_to_quaternion
 
-__all__ = ["CdrReader", "OdometryView", "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr",
-           "odometry_from_cdr", "wrench_from_cdr", "wrench_stamped_cdr"]
+__all__ = ["CdrReader", "ImageView", "OdometryView", "diagnostic_array_cdr", "image_from_cdr",
+           "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr", "odometry_from_cdr",
+           "pose_with_covariance_stamped_cdr", "wrench_from_cdr", "wrench_stamped_cdr"]
 
 _NS = 1_000_000_000
 _LE_HEADER = b"\x00\x01\x00\x00"
@@ -246,17 +249,26 @@ def joint_state_cdr(stamp_ns: int, names: tuple[str, ...] | list[str], effort: A
     ValueError
         A negative stamp, or as many efforts as names not given.
     """
-    eff = [float(v) for v in np.asarray(effort, dtype=float).reshape(-1)]
+    eff = np.asarray(effort, dtype=float).reshape(-1).tolist()
     if len(eff) != len(names):
         raise ValueError(f"{len(names)} names but {len(eff)} efforts")
-    out = _header(stamp_ns, frame_id)
+    stamp = _header(stamp_ns, "")[:8]  # checks the stamp
+    return _LE_HEADER + stamp + _joint_state_middle(frame_id, tuple(names)) + struct.pack(
+        f"<{len(eff)}d", *eff)
+
+
+@functools.lru_cache(maxsize=32)
+def _joint_state_middle(frame_id: str, names: tuple[str, ...]) -> bytes:
+    """What a :func:`joint_state_cdr` frame has between the stamp and the efforts (the same
+    for every command of one driver): frame id, names, empty position and velocity, the
+    effort count and the padding to the doubles."""
+    out = _string(frame_id, 8)
     out += struct.pack("<I", len(names))
     for n in names:
-        out += _string(n, len(out))
+        out += _string(n, 8 + len(out))
     out += struct.pack("<II", 0, 0)  # position, velocity: empty
-    out += struct.pack("<I", len(eff))
-    out += b"\x00" * ((-len(out)) % 8)
-    return _LE_HEADER + out + struct.pack(f"<{len(eff)}d", *eff)
+    out += struct.pack("<I", len(names))
+    return out + b"\x00" * ((-(8 + len(out))) % 8)
 
 
 def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
@@ -275,3 +287,124 @@ def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
         rd.doubles(rd.count(8))
     effort = list(rd.doubles(rd.count(8)))
     return stamp, names, effort
+
+
+_POSE_COV_DOUBLES = struct.Struct("<43d")  # pose (7), its covariance (36)
+
+
+def pose_with_covariance_stamped_cdr(stamp_ns: int, x: float, y: float, z: float, yaw: float,
+                                     covariance: ArrayLike | None = None,
+                                     frame_id: str = "pool") -> bytes:
+    """A serialized (little-endian plain CDR) ``geometry_msgs/PoseWithCovarianceStamped`` of a
+    planar pose, as the localization publishes ``localization/camera_fix``.
+
+    Parameters
+    ----------
+    stamp_ns : int
+        ``header.stamp`` [ns], >= 0.
+    x, y, z : float
+        Position in ``frame_id`` [m].
+    yaw : float
+        Heading [rad] about +z (the orientation quaternion ``(0, 0, sin(yaw/2), cos(yaw/2))``).
+    covariance : array_like, optional
+        Full (6, 6) / (36,) row-major covariance or the planar (3, 3) block over
+        ``(x, y, yaw)`` [m^2, rad^2]; None: zeros.
+
+    Raises
+    ------
+    ValueError
+        Non-finite pose or covariance, wrong shapes, a negative stamp.
+    """
+    pose = [float(x), float(y), float(z), float(yaw)]
+    if not all(math.isfinite(v) for v in pose):
+        raise ValueError(f"pose must be finite, got x {x}, y {y}, z {z}, yaw {yaw}")
+    cov = _cov6(covariance, (0, 1, 5), "pose")
+    head = _header(stamp_ns, frame_id)
+    head += b"\x00" * ((-len(head)) % 8)
+    qx, qy, qz, qw = yaw_to_quaternion(pose[3])
+    return _LE_HEADER + head + _POSE_COV_DOUBLES.pack(*pose[:3], qx, qy, qz, qw, *cov.tolist())
+
+
+def _string_at(s: str, offset: int) -> bytes:
+    """A CDR string whose length field starts at body ``offset`` (any), alignment padding
+    before it included, none after it."""
+    data = str(s).encode() + b"\x00"
+    return b"\x00" * ((-offset) % 4) + struct.pack("<I", len(data)) + data
+
+
+def diagnostic_array_cdr(stamp_ns: int,
+                         statuses: list[tuple[str, int | str, str, str, Mapping[str, Any]]]
+                         ) -> bytes:
+    """A serialized (little-endian plain CDR) ``diagnostic_msgs/DiagnosticArray``.
+
+    The same message as :func:`bsr_ros.convert.make_diagnostic_array` of
+    :func:`~bsr_ros.convert.make_diagnostic_status` (values formatted alike: floats with 6
+    significant digits, booleans as ``true`` / ``false``).
+
+    Parameters
+    ----------
+    stamp_ns : int
+        ``header.stamp`` [ns], >= 0 (frame id empty).
+    statuses : list of (name, level, message, hardware_id, values)
+        One ``DiagnosticStatus`` each; ``level`` one of ``"OK"``, ``"WARN"``, ``"ERROR"``,
+        ``"STALE"`` or 0..3; ``values`` a mapping of key to value.
+
+    Raises
+    ------
+    ValueError
+        An unknown level, a negative stamp.
+    """
+    out = bytearray(_header(stamp_ns, ""))
+    out += struct.pack("<I", len(statuses))
+    for name, level, message, hardware_id, values in statuses:
+        lv = DIAG_LEVELS.get(level) if isinstance(level, str) else level
+        if lv not in DIAG_LEVELS.values():
+            raise ValueError(f"diagnostic level must be one of {list(DIAG_LEVELS)} or 0..3, "
+                             f"got {level!r}")
+        out.append(lv)
+        for text in (name, message, hardware_id):
+            out += _string_at(text, len(out))
+        out += b"\x00" * ((-len(out)) % 4) + struct.pack("<I", len(values))
+        for k, v in values.items():
+            out += _string_at(str(k), len(out))
+            out += _string_at(_fmt(v), len(out))
+    return _LE_HEADER + bytes(out)
+
+
+class ImageView(NamedTuple):
+    """A serialized ``sensor_msgs/Image`` read in place (see :func:`image_from_cdr`): the
+    fields of the message, ``stamp_ns`` [ns] for its ``header.stamp`` and ``data`` a
+    memoryview into the serialized bytes (no copy of the pixels)."""
+
+    stamp_ns: int
+    frame_id: str
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: memoryview
+
+
+def image_from_cdr(raw: bytes) -> ImageView:
+    """Read a serialized ``sensor_msgs/Image`` (plain CDR, either byte order) without copying
+    its pixels.
+
+    rclpy's typed take of a 740 x 500 mono8 image deserializes it into a C message and then
+    copies the pixels into a Python array; reading the serialized bytes skips both.
+
+    Raises
+    ------
+    ValueError
+        Not plain CDR, truncated, or a string that is not UTF-8.
+    """
+    rd = CdrReader(raw, "serialized image")
+    stamp = rd.stamp_ns()
+    frame_id = rd.string()
+    height, width = rd.take("II", 8, 4)
+    encoding = rd.string()
+    (big,) = rd.take("B", 1, 1)
+    step = rd.u32()
+    n = rd.count(1)
+    data = memoryview(raw)[rd.o:rd.o + n]
+    return ImageView(stamp, frame_id, height, width, encoding, big, step, data)
