@@ -50,11 +50,10 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 
 from bsr_model.config import ConfigError, Param, validate
 from bsr_model.params import MODEL_PARAMS, ModelParams
-from bsr_ros.cdr import odometry_cdr
+from bsr_ros.cdr import ImageView, image_from_cdr, odometry_cdr, pose_with_covariance_stamped_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
-    quaternion_msg,
     quaternion_to_yaw,
     stamp_to_ns,
     wrap_angle,
@@ -130,7 +129,8 @@ class LocalizationNodeSettings:
 
 
 def image_to_array(msg: Any) -> NDArray[np.uint8]:
-    """A ``sensor_msgs/Image`` as mono8 ``(H, W)`` or bgr8 ``(H, W, 3)`` uint8 array.
+    """A ``sensor_msgs/Image`` (or a :class:`bsr_ros.cdr.ImageView` of one) as mono8 ``(H, W)``
+    or bgr8 ``(H, W, 3)`` uint8 array.
 
     Raises
     ------
@@ -214,7 +214,10 @@ class LocalizationNode(Node):
         # camera_info after the image (the odometry waits for the image, not for the info,
         # which repeats the same intrinsics; a change takes effect from the next image)
         self.create_subscription(Imu, "imu/data", self._on_imu, sensor_qos(50))
-        self.create_subscription(Image, "camera/image_raw", self._on_image, sensor_qos(2))
+        # serialized (bsr_ros.cdr.image_from_cdr reads the pixels in place: rclpy's typed
+        # take deserialized each frame into a C message and copied it into a Python array)
+        self.create_subscription(Image, "camera/image_raw", self._on_image_raw, sensor_qos(2),
+                                 raw=True)
         # serialized: a repetition of the last one (the same bytes after the header's stamp)
         # is recognised without deserializing it
         self.create_subscription(CameraInfo, "camera/camera_info", self._on_camera_info,
@@ -232,8 +235,8 @@ class LocalizationNode(Node):
         self._imu_wall = -math.inf  # time.monotonic() of the last IMU reading
         self._last_image_ns: int | None = None
         self._last_odom: bytes | None = None  # serialized
-        self._last_fix: PoseWithCovarianceStamped | None = None  # of the last frame, or None
-        self._pending: tuple[Image, float] | None = None  # image waiting for its IMU
+        self._last_fix: bytes | None = None  # serialized, of the last frame, or None
+        self._pending: tuple[ImageView, float] | None = None  # image waiting for its IMU
         self._info_key: tuple | None = None
         self.counts: dict[str, int] = dict.fromkeys(
             ("images", "fixes", "missed", "bad_images", "old_frames", "repeated_frames",
@@ -349,10 +352,10 @@ class LocalizationNode(Node):
                    if v is not None and v < ns]
         return bool(starts) and self._input_ns < max(starts)
 
-    def _ready_for(self, img: Image) -> bool:
+    def _ready_for(self, img: ImageView) -> bool:
         """The held image can be processed: its IMU reading (and in lockstep with the dynamic
         model its interval's applied wrench) came."""
-        ns = stamp_to_ns(img.header.stamp)
+        ns = img.stamp_ns
         if self._imu_latest_ns is None or self._imu_latest_ns < ns:
             return False
         return not (self._lockstep and self._input_missing(ns))
@@ -378,7 +381,17 @@ class LocalizationNode(Node):
                 return
             self._fuse_imu_until(r[0])
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image_raw(self, raw: bytes) -> None:
+        try:
+            view = image_from_cdr(raw)
+        except ValueError as exc:
+            self.counts["bad_images"] += 1
+            self._last_problem = f"image rejected: {exc}"
+            self.get_logger().warning(self._last_problem, throttle_duration_sec=5.0)
+            return
+        self._on_image(view)
+
+    def _on_image(self, msg: ImageView) -> None:
         if self._pending is not None:  # a newer frame: do not hold the older one any longer
             self._process_pending()
         # its IMU reading (in lockstep also its interval's applied wrench) has not come yet
@@ -406,8 +419,8 @@ class LocalizationNode(Node):
         self._process(msg)
 
     # ------------------------------------------------------------------ per image
-    def _process(self, msg: Image) -> None:
-        ns = stamp_to_ns(msg.header.stamp)
+    def _process(self, msg: ImageView) -> None:
+        ns = msg.stamp_ns
         self.counts["images"] += 1
         if self._last_image_ns is not None and ns < self._last_image_ns:
             self.counts["old_frames"] += 1
@@ -461,7 +474,7 @@ class LocalizationNode(Node):
             return None
         return u0, v0, u1, v1
 
-    def _detect(self, msg: Image, window: tuple[int, int, int, int] | None = None
+    def _detect(self, msg: ImageView, window: tuple[int, int, int, int] | None = None
                 ) -> CameraFix | None:
         try:
             img = image_to_array(msg)
@@ -473,23 +486,20 @@ class LocalizationNode(Node):
             return None
 
     # ------------------------------------------------------------------ output
-    def _publish_fix(self, img: Image, fix: CameraFix) -> None:
-        m = PoseWithCovarianceStamped()
-        m.header.stamp = img.header.stamp
-        m.header.frame_id = "pool"
-        m.pose.pose.position.x = float(fix.x)
-        m.pose.pose.position.y = float(fix.y)
-        m.pose.pose.position.z = float(self.camera.settings.marker_height_m)
-        m.pose.pose.orientation = quaternion_msg(fix.yaw if fix.yaw is not None else 0.0)
-        m.pose.covariance = _cov6(np.asarray(fix.covariance, dtype=float))
+    def _publish_fix(self, img: ImageView, fix: CameraFix) -> None:
+        # serialized (bsr_ros.cdr), as the odometry
+        m = pose_with_covariance_stamped_cdr(
+            img.stamp_ns, fix.x, fix.y, self.camera.settings.marker_height_m,
+            fix.yaw if fix.yaw is not None else 0.0,
+            _cov6(np.asarray(fix.covariance, dtype=float)))
         self._last_fix = m
         self._pub_fix.publish(m)
 
-    def _publish_odom(self, img: Image, est: Estimate) -> None:
+    def _publish_odom(self, img: ImageView, est: Estimate) -> None:
         # serialized here (bsr_ros.cdr): building the message in Python and rclpy's
         # conversion of it took ~0.2 ms of the loop's critical path
         P = np.asarray(est.covariance)
-        odom = odometry_cdr(stamp_to_ns(img.header.stamp), est.state,
+        odom = odometry_cdr(img.stamp_ns, est.state,
                             pose_covariance=P[:3, :3], twist_covariance=P[3:, 3:])
         self._last_odom = odom
         self.counts["odom"] += 1
