@@ -74,7 +74,7 @@ from bsr_mpc.backstepping import BACKSTEPPING_PARAMS, BacksteppingSettings
 from bsr_mpc.mpc import MPC_PARAMS, MpcSettings
 from bsr_mpc.trajectories import Trajectory
 from bsr_mpc.trajectory_node import reference_from_cdr
-from bsr_ros.cdr import OdometryView, odometry_from_cdr, wrench_stamped_cdr
+from bsr_ros.cdr import OdometryView, diagnostic_array_cdr, odometry_from_cdr, wrench_stamped_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -333,9 +333,10 @@ class ControllerNode(Node):
             })
         else:
             values["applied"] = "zero"
-        status = make_diagnostic_status(self.get_fully_qualified_name(), level, message, values,
-                                        hardware_id="bsr_mpc")
-        self._pub_diag.publish(make_diagnostic_array(self.get_clock().now(), [status]))
+        # serialized (bsr_ros.cdr): one a step, the message objects cost ~0.14 ms a step
+        self._pub_diag.publish(diagnostic_array_cdr(
+            self.get_clock().now().nanoseconds,
+            [(self.get_fully_qualified_name(), level, message, "bsr_mpc", values)]))
 
     def _publish_diagnostics(self) -> None:
         """Periodic summary (and at once on a stale odometry)."""
