@@ -84,6 +84,49 @@ def test_per_thruster_tables():
     assert m.to_thrust(p)[1] == pytest.approx(2.0, abs=0.01)
 
 
+def _reference_pulse(t: float, grid, table, s: PwmSettings) -> int:
+    """The documented thrust -> pulse rule with np.interp over the table's own points on the
+    requested side of the deadband (the deadband edges are grid points here, at 0 N)."""
+    if abs(t) < s.zero_thrust_n or t == 0.0:
+        return s.neutral_us
+    g, th = np.asarray(grid), np.asarray(table)
+    side = g >= s.neutral_us + s.deadband_us if t > 0 else g <= s.neutral_us - s.deadband_us
+    p = float(np.interp(t, th[side], g[side]))
+    return int(np.clip(np.rint(p), s.min_us, s.max_us))
+
+
+@pytest.mark.parametrize("case", ["default", "per_thruster_beyond_limits"])
+def test_to_pulse_equals_np_interp_of_the_table(case):
+    grid, thrust = default_table()
+    if case == "default":
+        tables = [thrust] * 4
+    else:  # a grid reaching past the hard limits (clipped) and four different curves
+        grid = (1000.0, 1100.0, 1250.0, 1400.0, 1475.0, 1500.0, 1525.0, 1560.0, 1700.0,
+                1900.0, 2000.0)
+        base = np.array([-4.6, -3.9, -2.2, -0.7, 0.0, 0.0, 0.0, 0.13, 1.1, 3.7, 4.4])
+        tables = [base.tolist(), (0.8 * base).tolist(), (1.3 * base).tolist(),
+                  np.where(base > 0, 0.9 * base, 1.1 * base).tolist()]
+    s = settings_with_tables(PwmSettings(), grid, tables)
+    m = PwmMap(s)
+    pts = [np.random.default_rng(7).uniform(-7.0, 7.0, 4000),
+           np.linspace(-0.02, 0.02, 401),  # around the deadband and zero_thrust_n
+           [0.0, -0.0, 5e-324, -5e-324, s.zero_thrust_n, -s.zero_thrust_n, 1e-3, -1e-3,
+            20.0, -20.0, 1e300, -1e300]]
+    for row in tables:  # exact table points, just beside them, and their mirror images
+        r = np.asarray(row, dtype=float)
+        pts += [r, -r, np.nextafter(r, np.inf), np.nextafter(r, -np.inf)]
+    thrusts = np.concatenate(pts)
+    thrusts = np.concatenate([thrusts, thrusts[::-1], thrusts[1:], thrusts[2:], thrusts[3:]])
+    n = len(thrusts) // 4 * 4
+    for quad in thrusts[:n].reshape(-1, 4):
+        got = m.to_pulse(quad)
+        assert got.dtype == np.int64
+        want = [_reference_pulse(float(t), grid, tables[i], s) for i, t in enumerate(quad)]
+        assert got.tolist() == want, quad.tolist()
+    assert m.to_pulse([0.01, -0.01, 0.5, -0.5]).tolist() == m.to_pulse(
+        (0.01, -0.01, 0.5, -0.5)).tolist()  # any array-like, not only a float array
+
+
 def test_settings_refuse_bad_tables():
     grid, thrust = default_table()
     bad = list(thrust)
@@ -105,6 +148,10 @@ def test_settings_refuse_bad_tables():
         PwmSettings.from_flat({"pwm.neutral_us": 1500.5})
     with pytest.raises(ValueError, match="finite"):
         PwmMap().to_pulse([np.nan, 0, 0, 0])
+    with pytest.raises(ValueError, match="finite"):
+        PwmMap().to_pulse(np.array([0.0, np.inf, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="shape"):
+        PwmMap().to_pulse(np.zeros(3))
     with pytest.raises(ValueError, match="shape"):
         PwmMap().to_thrust([1500, 1500])
 

@@ -21,6 +21,8 @@ pulse offset beyond the 25 us deadband over the 375 us that remain to 1100/1900 
 
 from __future__ import annotations
 
+import math
+from bisect import bisect_right
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -198,15 +200,18 @@ class PwmMap:
         lo_db, hi_db = s.neutral_us - s.deadband_us, s.neutral_us + s.deadband_us
         self._grid = g
         self._tables = [np.asarray(row) for row in s.thrust_n]
-        self._fwd: list[tuple[NDArray, NDArray]] = []
-        self._rev: list[tuple[NDArray, NDArray]] = []
+        # per thruster, the inverse branches as plain-float breakpoints for to_pulse (the
+        # thrusts strictly increasing, the pulses, the slopes between them), or None when a
+        # branch is the single deadband edge and the thrust saturates at the hard limit
+        self._fwd: list[_Branch | None] = []
+        self._rev: list[_Branch | None] = []
         lo_lim, hi_lim = [], []
         for t in self._tables:
             # forward branch: (hi_db, 0) then the strictly rising table points beyond it
             sel = g > hi_db
-            self._fwd.append((np.r_[0.0, t[sel]], np.r_[float(hi_db), g[sel]]))
+            self._fwd.append(_branch(np.r_[0.0, t[sel]], np.r_[float(hi_db), g[sel]]))
             sel = g < lo_db
-            self._rev.append((np.r_[t[sel], 0.0], np.r_[g[sel], float(lo_db)]))
+            self._rev.append(_branch(np.r_[t[sel], 0.0], np.r_[g[sel], float(lo_db)]))
             lo_lim.append(self._table_thrust(t, float(s.min_us)))
             hi_lim.append(self._table_thrust(t, float(s.max_us)))
         self._t_lo = np.array(lo_lim)
@@ -246,20 +251,22 @@ class PwmMap:
         ValueError
             If ``thrusts`` has the wrong shape or is not finite.
         """
-        t = _vector(thrusts, self.n, "thrusts")
         s = self.settings
-        out = np.empty(self.n, dtype=np.int64)
-        for i, ti in enumerate(t):
-            if abs(ti) < s.zero_thrust_n or ti == 0.0:
-                p = float(s.neutral_us)
-            elif ti > 0:
-                tt, pp = self._fwd[i]
-                p = float(np.interp(ti, tt, pp)) if tt.size > 1 else float(s.max_us)
+        zero, neutral, lo, hi = s.zero_thrust_n, s.neutral_us, s.min_us, s.max_us
+        out = []
+        # plain floats and bisect (np.interp's arithmetic, see _interp): a numpy call per
+        # thruster cost more than the interpolation itself
+        for ti, fwd, rev in zip(_floats(thrusts, self.n, "thrusts"), self._fwd, self._rev,
+                                strict=True):
+            if abs(ti) < zero or ti == 0.0:
+                out.append(neutral)
+                continue
+            if ti > 0:
+                p = _interp(ti, fwd) if fwd is not None else float(hi)
             else:
-                tt, pp = self._rev[i]
-                p = float(np.interp(ti, tt, pp)) if tt.size > 1 else float(s.min_us)
-            out[i] = min(max(round(p), s.min_us), s.max_us)
-        return out
+                p = _interp(ti, rev) if rev is not None else float(lo)
+            out.append(min(max(round(p), lo), hi))
+        return np.array(out, dtype=np.int64)
 
     def to_thrust(self, pulses: ArrayLike) -> NDArray[np.float64]:
         """Thrust [N] per thruster for ``pulses`` [us] (shape (n,)); pulses beyond the hard
@@ -269,6 +276,46 @@ class PwmMap:
         p = np.clip(p, s.min_us, s.max_us)
         return np.array([self._table_thrust(t, float(pi))
                          for t, pi in zip(self._tables, p, strict=True)]) + 0.0
+
+
+#: An inverse branch: breakpoint thrusts [N] (strictly increasing), their pulses [us], and
+#: the slope [us/N] of each segment.
+_Branch = tuple[list[float], list[float], list[float]]
+
+
+def _branch(thrust: NDArray, pulse: NDArray) -> _Branch | None:
+    if thrust.size < 2:
+        return None
+    xs, ys = thrust.tolist(), pulse.tolist()
+    slopes = [(ys[j + 1] - ys[j]) / (xs[j + 1] - xs[j]) for j in range(len(xs) - 1)]
+    return xs, ys, slopes
+
+
+def _interp(x: float, branch: _Branch) -> float:
+    """``np.interp(x, xs, ys)`` for a finite ``x`` with the same arithmetic (numpy's
+    ``arr_interp``: the end values beyond the ends, the table value at a breakpoint, else
+    ``slope * (x - xs[j]) + ys[j]`` with ``slope = (ys[j+1] - ys[j]) / (xs[j+1] - xs[j])``)."""
+    xs, ys, slopes = branch
+    if x < xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    j = bisect_right(xs, x) - 1  # xs[j] <= x < xs[j + 1]
+    if xs[j] == x:
+        return ys[j]
+    return slopes[j] * (x - xs[j]) + ys[j]
+
+
+def _floats(v: ArrayLike, n: int, what: str) -> list[float]:
+    """``v`` as ``n`` finite Python floats (the checks of :func:`_vector`, without its
+    array reductions for the common case, a float array of the right shape)."""
+    if isinstance(v, np.ndarray) and v.dtype == np.float64 and v.shape == (n,):
+        out = v.tolist()
+    else:
+        out = _vector(v, n, what).tolist()
+    if not all(map(math.isfinite, out)):
+        raise ValueError(f"{what} must be finite, got {out}")
+    return out
 
 
 def _vector(v: ArrayLike, n: int, what: str) -> NDArray[np.float64]:
