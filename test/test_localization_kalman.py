@@ -280,3 +280,40 @@ def test_prefetched_time_updates_give_the_same_estimates(model: str) -> None:
         a, b = ahead.update_camera(t, _fix(*fixes[k])), plain.update_camera(t, _fix(*fixes[k]))
         assert a.state.tobytes() == b.state.tobytes()
         assert a.covariance.tobytes() == b.covariance.tobytes()
+
+
+def test_kinematic_process_noise_is_van_loans_block_exponential() -> None:
+    """The closed-form Qd equals Van Loan's (expm of [[-A, Qc], [0, A^T]] dt) and the direct
+    quadrature of exp(A s) Qc exp(A s)^T, over headings, speeds and steps."""
+    import scipy.integrate
+    import scipy.linalg
+
+    from bsr_localization.kalman import kinematic_process_noise
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        th, u = rng.uniform(-4.0, 4.0), rng.normal(0.0, 0.5)
+        dt = float(rng.choice([1e-4, 0.01, 0.05, 0.2, 1.0]))
+        qc = tuple(float(v) for v in 10.0 ** rng.uniform(-6.0, 0.0, 5))
+        A = np.zeros((5, 5))
+        A[0, 2], A[0, 3] = -u * math.sin(th), math.cos(th)
+        A[1, 2], A[1, 3] = u * math.cos(th), math.sin(th)
+        A[2, 4] = 1.0
+        Qc = np.diag(qc)
+        M = np.zeros((10, 10))
+        M[:5, :5], M[:5, 5:], M[5:, 5:] = -A, Qc, A.T
+        E = scipy.linalg.expm(M * dt)
+        ref = E[5:, 5:].T @ E[:5, 5:]
+        got = kinematic_process_noise(th, u, qc, dt)
+        np.testing.assert_allclose(got, got.T, rtol=0, atol=0)
+        np.testing.assert_allclose(got, 0.5 * (ref + ref.T), rtol=1e-9,
+                                   atol=1e-12 * np.abs(ref).max())
+    # one case by quadrature, independent of both
+    th, u, dt, qc = 0.7, 0.3, 0.5, (1e-3, 2e-3, 3e-3, 4e-2, 5e-2)
+    A = np.zeros((5, 5))
+    A[0, 2], A[0, 3], A[1, 2], A[1, 3], A[2, 4] = (-u * math.sin(th), math.cos(th),
+                                                   u * math.cos(th), math.sin(th), 1.0)
+    quad, _ = scipy.integrate.quad_vec(
+        lambda s: scipy.linalg.expm(A * s) @ np.diag(qc) @ scipy.linalg.expm(A * s).T, 0.0, dt)
+    np.testing.assert_allclose(kinematic_process_noise(th, u, qc, dt), quad, rtol=1e-10,
+                               atol=1e-15)

@@ -69,6 +69,7 @@ __all__ = [
     "LocalizationSettings",
     "PoseEKF",
     "arc_step",
+    "kinematic_process_noise",
     "wrap_angle",
 ]
 
@@ -191,6 +192,54 @@ class Estimate:
     nis: float | None = None
 
 
+def kinematic_process_noise(theta: float, u: float, qc: tuple[float, ...], dt: float
+                            ) -> NDArray:
+    """Discrete process noise of the kinematic model linearized at heading ``theta``, speed
+    ``u``, in closed form.
+
+    ``Qd = int_0^dt exp(A s) Qc exp(A s)^T ds`` for the unicycle's continuous Jacobian ``A``
+    (``dx/dtheta = -u sin theta``, ``dx/du = cos theta``, ``dy/dtheta = u cos theta``,
+    ``dy/du = sin theta``, ``dtheta/dr = 1``) and a diagonal white-noise intensity ``Qc``.
+    ``A^3 = 0``, so ``exp(A s) = I + A s + A^2 s^2 / 2`` exactly and every entry is a
+    polynomial in ``dt``: the same matrix as Van Loan's block exponential (the tests compare
+    them), without a 10 x 10 matrix exponential per time update.
+
+    Parameters
+    ----------
+    theta : float
+        Heading of the linearization point [rad].
+    u : float
+        Surge speed of the linearization point [m/s].
+    qc : tuple of 5 floats
+        Diagonal of ``Qc`` over ``(x, y, theta, u, r)``: [m^2/s, m^2/s, rad^2/s, m^2/s^3,
+        rad^2/s^3].
+    dt : float
+        Step [s].
+
+    Returns
+    -------
+    ndarray, shape (5, 5)
+        ``Qd``, symmetric, in the units of the state covariance.
+    """
+    q0, q1, q2, q3, q4 = qc
+    a02, a03 = -u * math.sin(theta), math.cos(theta)
+    a12, a13 = u * math.cos(theta), math.sin(theta)
+    d2, d3, d4, d5 = dt * dt / 2.0, dt**3 / 3.0, dt**4 / 8.0, dt**5 / 20.0
+    d3_6 = dt**3 / 6.0
+    q00 = q0 * dt + (q2 * a02 * a02 + q3 * a03 * a03) * d3 + q4 * a02 * a02 * d5
+    q01 = (q2 * a02 * a12 + q3 * a03 * a13) * d3 + q4 * a02 * a12 * d5
+    q11 = q1 * dt + (q2 * a12 * a12 + q3 * a13 * a13) * d3 + q4 * a12 * a12 * d5
+    q02, q12 = (q2 * d2 + q4 * d4) * a02, (q2 * d2 + q4 * d4) * a12
+    q03, q13 = q3 * a03 * d2, q3 * a13 * d2
+    q04, q14 = q4 * a02 * d3_6, q4 * a12 * d3_6
+    q22, q24 = q2 * dt + q4 * d3, q4 * d2
+    return np.array([[q00, q01, q02, q03, q04],
+                     [q01, q11, q12, q13, q14],
+                     [q02, q12, q22, 0.0, q24],
+                     [q03, q13, 0.0, q3 * dt, 0.0],
+                     [q04, q14, q24, 0.0, q4 * dt]])
+
+
 def arc_step(x: NDArray, dt: float) -> tuple[NDArray, NDArray]:
     """Exact unicycle motion over ``dt`` [s] at constant ``u, r``, and its Jacobian.
 
@@ -260,8 +309,9 @@ class PoseEKF:
         self.settings = settings or LocalizationSettings()
         self.model = model or ModelParams()
         s = self.settings
-        self._qc = np.diag([s.position_noise, s.position_noise, s.yaw_noise, s.accel_noise,
-                            s.yaw_accel_noise])
+        self._qc_diag = (s.position_noise, s.position_noise, s.yaw_noise, s.accel_noise,
+                         s.yaw_accel_noise)
+        self._qc = np.diag(self._qc_diag)
         self._ready = False
         self._x = np.zeros(5)
         self._P = np.eye(5)
@@ -337,18 +387,14 @@ class PoseEKF:
     def _propagate(self, x: NDArray, P: NDArray, dt: float) -> tuple[NDArray, NDArray]:
         if dt <= 0.0:
             return x, P
-        if self.settings.process_model == "dynamic":
-            substeps = max(1, math.ceil(dt / 0.005))
-            xn = rk4_step(x, self._tau, dt, self.model, substeps)
-            A, _ = continuous_jacobians(x, self.model)
-        else:
+        if self.settings.process_model == "kinematic":
             xn, F = arc_step(x, dt)
-            A = np.zeros((5, 5))
-            A[0, 2] = -x[3] * math.sin(x[2])
-            A[0, 3] = math.cos(x[2])
-            A[1, 2] = x[3] * math.cos(x[2])
-            A[1, 3] = math.sin(x[2])
-            A[2, 4] = 1.0
+            Pn = F @ P @ F.T + kinematic_process_noise(float(x[2]), float(x[3]), self._qc_diag,
+                                                       dt)
+            return xn, 0.5 * (Pn + Pn.T)
+        substeps = max(1, math.ceil(dt / 0.005))
+        xn = rk4_step(x, self._tau, dt, self.model, substeps)
+        A, _ = continuous_jacobians(x, self.model)
         M = np.zeros((10, 10))
         M[:5, :5] = -A
         M[:5, 5:] = self._qc
@@ -356,9 +402,7 @@ class PoseEKF:
         E = scipy.linalg.expm(M * dt)
         Phi = E[5:, 5:].T
         Qd = Phi @ E[:5, 5:]
-        if self.settings.process_model == "dynamic":
-            F = Phi
-        Pn = F @ P @ F.T + 0.5 * (Qd + Qd.T)
+        Pn = Phi @ P @ Phi.T + 0.5 * (Qd + Qd.T)
         return xn, 0.5 * (Pn + Pn.T)
 
     @staticmethod
@@ -408,23 +452,24 @@ class PoseEKF:
 
     def _update(self, z: NDArray, rows: list[int], R: NDArray, angle: list[bool]
                 ) -> tuple[bool, float]:
-        H = np.zeros((len(rows), 5))
-        H[np.arange(len(rows)), rows] = 1.0
+        # H selects the state rows ``rows``: H P H^T and P H^T by indexing
         nu = z - self._x[rows]
         for i, is_angle in enumerate(angle):
             if is_angle:
                 nu[i] = wrap_angle(nu[i])
-        S = H @ self._P @ H.T + R
+        PHt = self._P[:, rows]
+        S = PHt[rows] + R
         try:
-            Sinv_nu = np.linalg.solve(S, nu)
+            Sinv = np.linalg.inv(S)
         except np.linalg.LinAlgError:
             return False, math.inf
-        nis = float(nu @ Sinv_nu)
+        nis = float(nu @ Sinv @ nu)
         if not nis <= self._gate[len(rows)]:
             return False, nis
-        K = self._P @ H.T @ np.linalg.inv(S)
+        K = PHt @ Sinv
         self._x = self._x + K @ nu
-        IKH = np.eye(5) - K @ H
+        IKH = np.eye(5)
+        IKH[:, rows] -= K
         P = IKH @ self._P @ IKH.T + K @ R @ K.T
         self._P = 0.5 * (P + P.T)
         return True, nis
