@@ -238,9 +238,39 @@ def test_one_way_jets_never_pull():
     assert a.thrusts[0] == 0.0 and a.thrusts[3] == 0.0
 
 
+def test_fast_path_is_the_previous_pseudo_inverse_formula_to_the_bit():
+    """Unsaturated wrenches: thrusts ``pinv(E) @ w`` and wrench ``E @ thrusts``, computed as
+    numpy computes them (the thrusts' last bit included, whatever form the wrench comes in)."""
+    g = ThrusterGeometry.default()
+    alloc = Allocator(g)
+    E = g.effectiveness()
+    P = np.ascontiguousarray(np.linalg.pinv(E, rcond=1e-12))
+    rng = np.random.default_rng(11)
+    ws = np.vstack([rng.uniform([-3.0, -0.086], [3.0, 0.086], (3000, 2)),
+                    rng.uniform([-12.5, -0.4], [12.5, 0.4], (3000, 2))])
+    n_fast = n_sat = 0
+    for w in ws:
+        t = P @ w
+        forms = (tuple(w.tolist()), w.tolist(), w)
+        outs = [alloc.allocate(f) for f in forms]
+        if not np.all((t > g.t_min) & (t < g.t_max)):
+            n_sat += 1
+            assert all(np.all(a.thrusts >= g.t_min) and np.all(a.thrusts <= g.t_max)
+                       for a in outs)
+            continue
+        n_fast += 1
+        for a in outs:
+            assert a.exact
+            assert a.thrusts.tobytes() == (t + 0.0).tobytes()
+            assert a.wrench.tobytes() == (E @ t).tobytes()
+            assert a.requested.tobytes() == w.tobytes()
+    assert n_fast > 3000 and n_sat > 1000
+
+
 def test_bad_input_raises_and_output_is_deterministic_and_fast():
     alloc = Allocator(ThrusterGeometry.default())
-    for bad in ([math.nan, 0.0], [0.0, math.inf], [1.0], [1.0, 2.0, 3.0], "ab", None):
+    for bad in ([math.nan, 0.0], [0.0, math.inf], [1.0], [1.0, 2.0, 3.0], "ab", None,
+                (math.nan, 0.0), (0.0, -math.inf), (1.0,), (1.0, "x")):
         with pytest.raises(ValueError, match="wrench"):
             alloc.allocate(bad)
     big = alloc.allocate([1e300, -1e300])

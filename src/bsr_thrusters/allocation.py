@@ -109,6 +109,10 @@ class Allocation:
 
 
 def _as_wrench(wrench: ArrayLike) -> NDArray[np.float64]:
+    if type(wrench) is tuple and len(wrench) == 2:  # the driver's (Fu, Fr) of Python floats
+        fu, fr = wrench
+        if type(fu) is float and type(fr) is float and math.isfinite(fu) and math.isfinite(fr):
+            return np.array(wrench)  # what the general path gives, without its reductions
     try:
         w = np.array(wrench, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -151,10 +155,12 @@ class Allocator:
             if free.any():
                 M[k][free] = np.linalg.pinv(E[:, free], rcond=1e-12)
         self._M = M
+        self._M0 = M[0]              # the all-free pattern: the plain pseudo-inverse
         self._b = b
         self._c = b @ E.T            # (m, 2) wrench of the fixed thrusts
         self._lo = lo
         self._hi = hi
+        self._bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))  # plain floats
         # half-plane description of the achievable zonotope W = {E T}: normals . w <= h
         normals = []
         cols = [E[:, i] / np.hypot(*E[:, i]) for i in range(n) if np.hypot(*E[:, i]) > 1e-12]
@@ -235,11 +241,17 @@ class Allocator:
         inside every limit (else None). It is then the solution of (1): no feasible ``T`` has
         a smaller norm, and the enumeration would pick it too (pattern 0, every thruster
         free)."""
-        t = self._M[0] @ w
-        if not np.all((t > self._lo) & (t < self._hi)):
-            return None
+        # The two products stay numpy's (its matmul may round differently from a plain-float
+        # dot product, e.g. by fused multiply-adds, and the thrusts must not change); the
+        # checks on their 4 and 2 values are plain floats, as numpy's reductions cost more on
+        # arrays this small than the products themselves.
+        t = self._M0 @ w
+        for ti, (lo, hi) in zip(t.tolist(), self._bounds, strict=True):
+            if not lo < ti < hi:
+                return None
         applied = self._E @ t
-        if np.abs(applied - w).max() > 1e-9 * (1.0 + np.abs(w).max()):
+        (a0, a1), (w0, w1) = applied.tolist(), w.tolist()
+        if max(abs(a0 - w0), abs(a1 - w1)) > 1e-9 * (1.0 + max(abs(w0), abs(w1))):
             return None
         return Allocation(thrusts=t + 0.0, wrench=applied, requested=w, exact=True)  # no -0.0
 
