@@ -63,12 +63,7 @@ from std_msgs.msg import MultiArrayDimension, UInt16MultiArray
 
 from bsr_model.config import ConfigError, Param, validate
 from bsr_ros.cdr import joint_state_cdr, wrench_from_cdr
-from bsr_ros.convert import (
-    make_diagnostic_array,
-    make_diagnostic_status,
-    stamp_to_ns,
-    to_stamp,
-)
+from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, to_stamp
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
 from bsr_ros.qos import command_qos, diagnostics_qos
@@ -212,11 +207,12 @@ class DriverNode(Node):
             f"'{self.allocator.settings.priority}', thrusters {list(self.geometry.names)}")
 
     # ------------------------------------------------------------------ output
-    def _emit(self, stamp: Any, thrusts: np.ndarray, pulses: np.ndarray,
+    def _emit(self, stamp_ns: int, thrusts: np.ndarray, pulses: np.ndarray,
               wrench: np.ndarray) -> None:
         # serialized here (bsr_ros.cdr): the message object and rclpy's conversion of it
-        # took ~0.04 ms of the loop's critical path
-        cmd = joint_state_cdr(stamp_to_ns(stamp), self.geometry.names, thrusts)
+        # took ~0.04 ms of the loop's critical path. The stamp stays integer ns: a Time
+        # message (~17 us) is built only for the applied wrench, when it has a listener
+        cmd = joint_state_cdr(stamp_ns, self.geometry.names, thrusts)
         self._send_link(pulses, thrusts)
         self._pub_cmd.publish(cmd)
         # pwm and the applied wrench only to a listener (recorders, the localization's
@@ -229,7 +225,7 @@ class DriverNode(Node):
             self._pub_pwm.publish(pwm)
         if self._pub_applied.get_subscription_count():
             applied = WrenchStamped()
-            applied.header.stamp = stamp
+            applied.header.stamp = to_stamp(stamp_ns)
             applied.header.frame_id = "base_link"
             applied.wrench.force.x = float(wrench[0])
             applied.wrench.torque.z = float(wrench[1])
@@ -246,20 +242,20 @@ class DriverNode(Node):
             self.get_logger().error(f"serial link refused pulses {pulses.tolist()}: {exc}",
                                     throttle_duration_sec=2.0)
 
-    def _go_neutral(self, stamp: Any, reason: str) -> None:
+    def _go_neutral(self, stamp_ns: int, reason: str) -> None:
         self._neutral_repeat_at = time.monotonic()
         self._active = False
         self._reason = reason
         self._thrusts = np.zeros(self.geometry.n)
         self._pulses = self.pwm.neutral()
-        self._emit(stamp, self._thrusts, self._pulses, np.zeros(2))
+        self._emit(stamp_ns, self._thrusts, self._pulses, np.zeros(2))
         self._publish_diagnostics()
 
-    def _latest_stamp(self) -> Any:
-        """The last wrench's stamp (the node clock's time if there was none)."""
+    def _latest_stamp_ns(self) -> int:
+        """The last wrench's stamp [ns] (the node clock's time if there was none)."""
         if self._last_stamp_ns is not None:
-            return to_stamp(int(self._last_stamp_ns))
-        return to_stamp(int(self.get_clock().now().nanoseconds))
+            return int(self._last_stamp_ns)
+        return int(self.get_clock().now().nanoseconds)
 
     def _check_publishers(self) -> bool:
         """Count the publishers on ``cmd/wrench``; enter or leave the refusing state.
@@ -284,7 +280,7 @@ class DriverNode(Node):
                     self._reason = self._conflict_reason(n)
                     self._publish_diagnostics()
                 else:
-                    self._go_neutral(self._latest_stamp(), self._conflict_reason(n))
+                    self._go_neutral(self._latest_stamp_ns(), self._conflict_reason(n))
             elif n != self._conflict_count:
                 self._cmd_publisher_nodes = self._publisher_nodes()
                 self._reason = self._conflict_reason(n)
@@ -322,9 +318,8 @@ class DriverNode(Node):
             self._cmd_at = None
             self.get_logger().warning(f"unreadable wrench ({exc}): thrusters neutral",
                                       throttle_duration_sec=2.0)
-            self._go_neutral(self._latest_stamp(), "neutral: unreadable wrench")
+            self._go_neutral(self._latest_stamp_ns(), "neutral: unreadable wrench")
             return
-        stamp = to_stamp(stamp_ns)
         self._last_stamp_ns = max(self._last_stamp_ns or 0, stamp_ns)
         if self._check_publishers():
             # answered with neutral, stamped like the refused wrench (lockstep still steps)
@@ -333,16 +328,16 @@ class DriverNode(Node):
             self._active = False
             self._thrusts = np.zeros(self.geometry.n)
             self._pulses = self.pwm.neutral()
-            self._emit(stamp, self._thrusts, self._pulses, np.zeros(2))
+            self._emit(stamp_ns, self._thrusts, self._pulses, np.zeros(2))
             return
-        if not all(math.isfinite(c) for c in comps):
+        if not all(map(math.isfinite, comps)):
             self.rejected += 1
             self._cmd_at = None
             fx, fy, fz, tx, ty, tz = comps
             self.get_logger().warning(
                 f"non-finite wrench (force {fx}, {fy}, {fz}; torque {tx}, {ty}, {tz}): "
                 f"thrusters neutral", throttle_duration_sec=2.0)
-            self._go_neutral(stamp, "neutral: non-finite wrench")
+            self._go_neutral(stamp_ns, "neutral: non-finite wrench")
             return
         alloc = self.allocator.allocate((comps[0], comps[5]))
         self.commands += 1
@@ -353,7 +348,7 @@ class DriverNode(Node):
         self._reason = "active" if alloc.exact else "active (wrench beyond the thrusters' reach)"
         self._thrusts = alloc.thrusts
         self._pulses = self.pwm.to_pulse(alloc.thrusts)
-        self._emit(stamp, alloc.thrusts, self._pulses, alloc.wrench)
+        self._emit(stamp_ns, alloc.thrusts, self._pulses, alloc.wrench)
 
     def _on_watchdog(self) -> None:
         self._check_publishers()
@@ -367,7 +362,7 @@ class DriverNode(Node):
             if (self._reason.startswith("neutral:") and self._last_stamp_ns is not None
                     and now - self._neutral_repeat_at >= _NEUTRAL_REPEAT_S):
                 self._neutral_repeat_at = now
-                self._emit(self._latest_stamp(), self._thrusts, self._pulses, np.zeros(2))
+                self._emit(self._latest_stamp_ns(), self._thrusts, self._pulses, np.zeros(2))
             return
         age = time.monotonic() - self._cmd_at
         if age <= self.settings.cmd_timeout_s:
@@ -377,7 +372,7 @@ class DriverNode(Node):
         self.get_logger().warning(
             f"no wrench for {age:.3f} s (timeout {self.settings.cmd_timeout_s} s): "
             f"thrusters neutral", throttle_duration_sec=2.0)
-        self._go_neutral(self._latest_stamp(),
+        self._go_neutral(self._latest_stamp_ns(),
                          f"neutral: command timeout (age {age:.3f} s > "
                          f"{self.settings.cmd_timeout_s} s)")
 
