@@ -144,9 +144,11 @@ def test_second_publisher_makes_the_driver_refuse_until_it_is_gone(ros_domain, n
         assert int(values["refused_second_publisher"]) >= 25
 
 
-def test_a_silent_second_publisher_is_enough_to_refuse(ros_domain, node_procs):
+@pytest.mark.parametrize("qos", ["command", "best_effort"])
+def test_a_silent_second_publisher_is_enough_to_refuse(ros_domain, node_procs, qos):
     """A second publisher that sends nothing (a stray tool left open) still makes the driver
-    refuse the one controller's commands: the count decides, not the traffic."""
+    refuse the one controller's commands: the count decides, not the traffic. A best-effort
+    one never matches the driver's reliable subscription; the graph's count still sees it."""
     node_procs.start_node("thruster_driver", "bsr_thrusters.driver_node",
                           params={"driver.cmd_timeout_s": 0.25})
     node_procs.wait_ready("thruster_driver", timeout=30)
@@ -161,7 +163,11 @@ def test_a_silent_second_publisher_is_enough_to_refuse(ros_domain, node_procs):
         node_procs.wait_ready("controller_a", timeout=30)
         client.wait_for(lambda: any(e == pytest.approx([0.3] * 4) for _, e in cmds),
                         timeout=15, what="the first controller's thrust")
-        stray = client.publisher("cmd/wrench", WrenchStamped)  # never publishes
+        profile = None
+        if qos == "best_effort":
+            from rclpy.qos import QoSProfile, ReliabilityPolicy
+            profile = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+        stray = client.publisher("cmd/wrench", WrenchStamped, qos=profile)  # never publishes
         t_det = client.wait_for(lambda: _first_error_stamp(diags), timeout=10,
                                 what="an ERROR diagnostic for the silent second publisher")
         client.spin_for(0.5)

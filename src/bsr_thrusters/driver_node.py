@@ -24,13 +24,18 @@ Neutral (every thrust 0, every pulse neutral)
 
     * while more than one publisher is on ``cmd/wrench`` (two controllers, a stray test tool):
       every wrench is refused and answered with a neutral command carrying its stamp, and the
-      diagnostics are at level ERROR naming the topic and the publisher count. The count
-      (``count_publishers``, a graph query of about 15 us) is checked on every steady-clock
-      watchdog tick and on every wrench, so a second controller's first commands are refused
-      as soon as discovery has announced it. When the count is back to one the driver
-      resumes with the next wrench (never with one received while refusing). A publisher whose
-      process was killed stays in the graph until DDS declares its participant lost (its lease
-      duration), so refusal may outlast a killed second controller by that long.
+      diagnostics are at level ERROR naming the topic and the publisher count. The count is
+      the larger of the graph's publisher count (``count_publishers``, a graph query of about
+      25 us through rclpy) and the number of publishers matched with the driver's
+      subscription (about 5 us). Every wrench reads the matched count: DDS delivers data only
+      from a matched publisher, so a second controller's first wrench finds itself counted
+      and is refused. The graph count, which also sees a publisher that is not matched (an
+      incompatible QoS, matching still under way), is queried on every steady-clock watchdog
+      tick (``driver.watchdog_period_s``) and, while refusing, on every wrench. When the count
+      is back to one the driver resumes with the next wrench (never with one received while
+      refusing). A publisher whose process was killed stays in the graph until DDS declares
+      its participant lost (its lease duration), so refusal may outlast a killed second
+      controller by that long.
 
     The reason is the diagnostics' message (level WARN while neutral after a fault, ERROR while
     refusing a second publisher).
@@ -187,6 +192,7 @@ class DriverNode(Node):
         self._reason = "no command yet"
         self._neutral_repeat_at = 0.0  # time.monotonic() of the last neutral repeat
         self._cmd_publisher_count = 0   # publishers on cmd/wrench at the last check
+        self._graph_publisher_count = 0  # of them, the graph's count at its last query
         self._refusing = False          # more than one publisher: every wrench refused
         self._conflict_count = 0        # publisher count named in the refusal reason
         self._cmd_publisher_nodes = ""  # their nodes, looked up when the count changes
@@ -257,15 +263,24 @@ class DriverNode(Node):
             return int(self._last_stamp_ns)
         return int(self.get_clock().now().nanoseconds)
 
-    def _check_publishers(self) -> bool:
+    def _check_publishers(self, graph: bool = True) -> bool:
         """Count the publishers on ``cmd/wrench``; enter or leave the refusing state.
+
+        Parameters
+        ----------
+        graph : bool
+            Query the graph's count too (else its last value is used with the fresh matched
+            count; module docstring). Always queried while refusing.
 
         Returns
         -------
         bool
             True while refusing (more than one publisher).
         """
-        n = self.count_publishers(self._wrench_topic)
+        n = self._sub_wrench.get_publisher_count()  # matched with this subscription
+        if graph or self._refusing or n > 1:
+            self._graph_publisher_count = self.count_publishers(self._wrench_topic)
+        n = max(n, self._graph_publisher_count)
         self._cmd_publisher_count = n
         if n > 1:
             if not self._refusing:
@@ -321,7 +336,7 @@ class DriverNode(Node):
             self._go_neutral(self._latest_stamp_ns(), "neutral: unreadable wrench")
             return
         self._last_stamp_ns = max(self._last_stamp_ns or 0, stamp_ns)
-        if self._check_publishers():
+        if self._check_publishers(graph=False):
             # answered with neutral, stamped like the refused wrench (lockstep still steps)
             self.refused_conflict += 1
             self._cmd_at = None
