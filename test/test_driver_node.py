@@ -147,6 +147,24 @@ def test_allocation_through_node_reproduces_wrench_and_nan_is_neutral(ros_domain
         client.wait_for(lambda: any("non-finite" in s.message for d in diags for s in d.status),
                         timeout=5, what="a diagnostic naming the non-finite wrench")
 
+        # a stamp before the epoch (the command could not carry it): neutral, the driver
+        # stays up and the next wrench acts again
+        pub.publish(_wrench(8, 1.0, 0.02))
+        client.wait_for(lambda: _by_stamp(cmds, 8) and any(_by_stamp(cmds, 8).effort),
+                        timeout=10, what="command for stamp 8")
+        n8 = len(cmds)
+        pub.publish(_wrench(-5, 1.0, 0.02))
+        neutral = client.wait_for(lambda: cmds[n8:] and cmds[-1], timeout=10,
+                                  what="neutral command for the negative stamp")
+        assert list(neutral.effort) == [0.0] * 4
+        assert neutral.header.stamp.sec == 8  # stamped like the last readable wrench
+        client.wait_for(lambda: any("unreadable" in s.message for d in diags for s in d.status),
+                        timeout=5, what="a diagnostic naming the unreadable wrench")
+        pub.publish(_wrench(9, 1.0, 0.02))
+        again = client.wait_for(lambda: _by_stamp(cmds, 9), timeout=10,
+                                what="command for stamp 9")
+        assert sum(again.effort) == pytest.approx(1.0, abs=1e-9)
+
 
 def test_killed_command_source_brings_thrusters_to_neutral(ros_domain, node_procs, tmp_path):
     """Neutral within cmd_timeout + 50 ms of the SIGKILL; a measurement during which this

@@ -88,6 +88,8 @@ NODE_NAME = "thruster_driver"
 
 #: While neutral after a fault, the neutral command is published again this often [s].
 _NEUTRAL_REPEAT_S = 0.2
+#: Stamps a command can carry: builtin_interfaces/Time seconds are int32 [ns].
+_STAMP_LIMIT_NS = 2**31 * 1_000_000_000
 
 #: Declared driver parameters.
 DRIVER_PARAMS: tuple[Param, ...] = (
@@ -328,6 +330,8 @@ class DriverNode(Node):
     def _on_wrench(self, raw: bytes) -> None:
         try:
             stamp_ns, comps = wrench_from_cdr(raw)
+            if not 0 <= stamp_ns < _STAMP_LIMIT_NS:  # the command could not carry it
+                raise ValueError(f"stamp {stamp_ns} ns is outside [0, 2^31) s")
         except ValueError as exc:  # unreadable: as a corrupt command, but with no stamp
             self.rejected += 1
             self._cmd_at = None
