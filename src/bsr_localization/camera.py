@@ -372,6 +372,14 @@ class CameraModel:
         self._center_f = self.center.tolist()
         self._dist_f = self.dist.tolist()
         self._tvec = -self.R_cw @ self.center
+        # for normalized_to_pixels: radial coefficients, K's upper 2x2 times the tangential
+        # terms' coefficients (on x^2, y^2, x y, r2), K's centre
+        k1, k2, p1, p2, k3 = self._dist_f
+        self._radial = np.array([k1, k2, k3])
+        self._K2 = np.array([[s.fx, s.skew], [0.0, s.fy]])
+        self._K2P = self._K2 @ np.array([[2.0 * p2, 0.0, 2.0 * p1, p2],
+                                         [0.0, 2.0 * p1, 2.0 * p2, p1]])
+        self._c2 = np.array([[s.cx], [s.cy]])
 
     @property
     def width(self) -> int:
@@ -432,6 +440,47 @@ class CameraModel:
         yd = yn * f + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
         st = self.settings
         return st.fx * xd + st.skew * yd + st.cx, st.fy * yd + st.cy
+
+    def normalized_to_pixels(self, xy: NDArray) -> NDArray:
+        """Distorted pixels of ideal normalized camera coordinates, vectorized, unchecked.
+
+        The model of :meth:`project` after the pinhole division (``plumb_bob`` distortion,
+        then ``K`` with skew) in a dozen whole-array numpy operations: for a few hundred
+        points per call, where the call overhead of ``cv2.projectPoints`` (and the Jacobian
+        it always computes) would dominate, e.g. the renderer's outlines. Agrees with
+        :meth:`project` to rounding (~1e-11 px over the pool; ``cv2.projectPoints`` goes
+        through a Rodrigues vector). Not validated: non-finite inputs give non-finite
+        pixels.
+
+        Parameters
+        ----------
+        xy : ndarray, shape (2, N), float64
+            Rows ``X/Z`` and ``Y/Z`` of points ``(X, Y, Z)`` in the camera frame, ``Z`` > 0
+            along the optical axis (rows, not the ``(N, 2)`` of the other methods: each row
+            is contiguous).
+
+        Returns
+        -------
+        ndarray, shape (2, N)
+            Rows ``u`` and ``v`` [px] (u right, v down, origin at the top-left pixel's
+            centre).
+        """
+        # with r2 = x^2 + y^2 and the radial factor f = 1 + k1 r2 + k2 r2^2 + k3 r2^3,
+        # (u, v) = K2 (f (x, y) + t) + (cx, cy), the tangential term
+        # t = (2 p1 x y + p2 (r2 + 2 x^2), p1 (r2 + 2 y^2) + 2 p2 x y) linear in
+        # q = (x^2, y^2, x y, r2) and K2 = [[fx, skew], [0, fy]]: K2 t = (K2 P) q
+        q = np.empty((6, xy.shape[1]))  # x^2, y^2, x y, r2, r2^2, r2^3
+        np.multiply(xy, xy, out=q[:2])
+        np.multiply(xy[0], xy[1], out=q[2])
+        np.add(q[0], q[1], out=q[3])
+        np.multiply(q[3], q[3], out=q[4])
+        np.multiply(q[4], q[3], out=q[5])
+        a = self._K2 @ xy
+        out = a * (self._radial @ q[3:])  # (f - 1) K2 (x, y)
+        out += a
+        out += self._K2P @ q[:4]
+        out += self._c2
+        return out
 
     def distort_normalized(self, xy: ArrayLike) -> NDArray:
         """Apply the ``plumb_bob`` model to ideal normalized coordinates, shape (N, 2)."""

@@ -23,6 +23,10 @@ Speed: the static scene is drawn (and blurred) once. Per frame only a patch arou
 redrawn and blurred, then seeded Gaussian pixel noise is added as a random window of a noise
 field drawn once at construction (independent noise for every frame would cost about 5 ms at
 740 x 500 with numpy; the shifted window gives a different pattern at the marker each frame).
+The robot's outlines are projected per frame with
+:meth:`~bsr_localization.camera.CameraModel.normalized_to_pixels` (the same model in a dozen
+numpy operations, ``cv2.projectPoints``'s per-call cost being most of a frame otherwise) from
+offsets rotated into the camera frame once, and filled after one rounding pass for all three.
 """
 
 from __future__ import annotations
@@ -63,6 +67,7 @@ RENDER_PARAMS: tuple[Param, ...] = (
 )
 
 _CIRCLE_VERTICES = 128
+_HOLE_VERTICES = 64
 _EDGE_SAMPLES = 200
 _SHIFT = 4  # fillPoly fractional bits: 1/16 px
 
@@ -160,14 +165,16 @@ class TopDownRenderer:
         h, w = camera.height, camera.width
         s = self.settings
         raw = np.full((h, w), s.deck_level, np.uint8)
-        self._fill(raw, _rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, POOL_DEPTH_M),
+        project = camera.project
+        self._fill(raw, project(_rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, POOL_DEPTH_M)),
                    s.wall_level)
-        self._fill(raw, _rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, 0.0), s.floor_level)
+        self._fill(raw, project(_rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, 0.0)),
+                   s.floor_level)
         if s.lane_lines:
             half = 0.025
             for y in (0.625, 1.25, 1.875):
-                self._fill(raw, _rectangle(0.3, y - half, POOL_LENGTH_M - 0.3, y + half, 0.0),
-                           s.lane_level)
+                self._fill(raw, project(_rectangle(0.3, y - half, POOL_LENGTH_M - 0.3,
+                                                   y + half, 0.0)), s.lane_level)
         self._raw = raw
         self._margin = int(math.ceil(4.0 * s.blur_sigma_px)) + 2 if s.blur_sigma_px > 0 else 0
         self._background = self._blur(raw)
@@ -175,11 +182,32 @@ class TopDownRenderer:
         if s.noise_std > 0:
             field = self._rng.normal(0.0, s.noise_std, (2 * h, 2 * w))
             self._noise = np.clip(np.rint(field), -255, 255).astype(np.int16)
+            # the field as its positive and negative parts: adding a window of the one and
+            # subtracting the other, both saturating, is cv2.add(img, noise, dtype=CV_8U)
+            # (the same pixels) in uint8 arithmetic, several times faster
+            self._noise_up = np.clip(self._noise, 0, 255).astype(np.uint8)
+            self._noise_down = np.clip(-self._noise, 0, 255).astype(np.uint8)
+        # the robot's three outlines (robot top, marker disc, hole) as offsets from their
+        # centres in normalized camera coordinates, once: the camera looks straight down
+        # (CameraModel: z_cam = -z_pool), so every point of the marker plane has the same
+        # depth and per frame only the two centres move
+        m = self.marker
+        radii = (s.robot_radius_m, m.radius_m, m.hole_radius_m)
+        counts = (_CIRCLE_VERTICES, _CIRCLE_VERTICES, _HOLE_VERTICES)
+        offsets = np.vstack([_circle(0.0, 0.0, r, 0.0, n)[:, :2]
+                             for r, n in zip(radii, counts, strict=True)])
+        ends = np.cumsum((0,) + counts).tolist()
+        self._spans = tuple(zip(ends[:-1], ends[1:], strict=True))  # columns of each outline
+        self._R_cw = camera.R_cw.tolist()
+        self._center = camera.center.tolist()
+        self._depth = camera.center[2] - camera.settings.marker_height_m  # [m]
+        self._outline_n = (camera.R_cw[:2, :2] @ offsets.T) / self._depth  # (2, N)
 
     # ------------------------------------------------------------------ drawing
-    def _fill(self, img: NDArray, outline_pool: NDArray, level: int,
-              offset: tuple[int, int] = (0, 0), projected: NDArray | None = None) -> None:
-        px = self.camera.project(outline_pool) if projected is None else projected
+    def _fill(self, img: NDArray, px: NDArray, level: int,
+              offset: tuple[int, int] = (0, 0)) -> None:
+        """Fill the polygon of the finite rows of ``px`` (shape (N, 2), [px]), shifted by
+        ``-offset``, anti-aliased at 1/16 px."""
         px = px[np.all(np.isfinite(px), axis=1)]
         if px.shape[0] < 3:
             return
@@ -219,7 +247,8 @@ class TopDownRenderer:
             h, w = bg.shape
             oy = int(self._rng.integers(0, h + 1))
             ox = int(self._rng.integers(0, w + 1))
-            cv2.add(bg, self._noise[oy:oy + h, ox:ox + w], dst=out, dtype=cv2.CV_8U)
+            cv2.add(bg, self._noise_up[oy:oy + h, ox:ox + w], dst=out)
+            cv2.subtract(out, self._noise_down[oy:oy + h, ox:ox + w], dst=out)
             return Frame(out, (oy, ox))
         np.copyto(out, bg)
         return Frame(out, None)
@@ -237,51 +266,129 @@ class TopDownRenderer:
         x, y, th = self._pose(pose)
         img = frame.pixels
         s, m = self.settings, self.marker
-        z = self.camera.settings.marker_height_m
         hx = x + m.hole_offset_m * math.cos(th)
         hy = y + m.hole_offset_m * math.sin(th)
-        # the three outlines projected in one call: robot top, marker disc, hole
-        n = _CIRCLE_VERTICES
-        outlines = np.vstack([_circle(x, y, s.robot_radius_m, z), _circle(x, y, m.radius_m, z),
-                              _circle(hx, hy, m.hole_radius_m, z, 64)])
-        allpx = self.camera.project(outlines)
-        robot_px, marker_px, hole_px = allpx[:n], allpx[n:2 * n], allpx[2 * n:]
-        bpx = robot_px if s.robot_radius_m >= m.radius_m else marker_px
-        if not np.all(np.isfinite(bpx)):
+        # the three outlines projected at once: robot top, marker disc, hole
+        px = self._project_outlines(x, y, hx, hy)  # (2, N): rows u, v [px]
+        if not math.isfinite(px.sum()):  # (a pose so far off that the distortion overflowed)
+            return self._draw_nonfinite(px, frame)
+        a, b = self._spans[0] if s.robot_radius_m >= m.radius_m else self._spans[1]
+        bu0, bu1, _, _ = cv2.minMaxLoc(px[0, a:b])  # the outer outline's bounding box
+        bv0, bv1, _, _ = cv2.minMaxLoc(px[1, a:b])
+        win = self._window(bu0, bv0, bu1, bv1, img.shape)
+        if win is None:
             return img
-        h, w = img.shape
-        pad = self._margin + 2
-        u0 = max(int(math.floor(bpx[:, 0].min())) - pad, 0)
-        v0 = max(int(math.floor(bpx[:, 1].min())) - pad, 0)
-        u1 = min(int(math.ceil(bpx[:, 0].max())) + pad + 1, w)
-        v1 = min(int(math.ceil(bpx[:, 1].max())) + pad + 1, h)
-        if u1 <= u0 or v1 <= v0:
-            return img
+        (u0, v0, u1, v1), (pu0, pv0, pu1, pv1) = win
         # redraw a patch larger by the blur margin, blur it, paste its inner part (with the
         # frame's noise window over it, as over the rest of the frame)
-        e = self._margin
-        pu0, pv0 = max(u0 - e, 0), max(v0 - e, 0)
-        pu1, pv1 = min(u1 + e, w), min(v1 + e, h)
         patch = self._raw[pv0:pv1, pu0:pu1].copy()
-        off = (pu0, pv0)
-        if s.robot_radius_m > 0:
-            self._fill(patch, outlines[:n], s.robot_level, off, robot_px)
-        self._fill(patch, outlines[n:2 * n], s.marker_level, off, marker_px)
-        self._fill(patch, outlines[2 * n:], s.robot_level, off, hole_px)
-        inner = self._blur(patch)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
-        if frame.noise_at is not None:
-            oy, ox = frame.noise_at
-            inner = cv2.add(inner, self._noise[oy + v0:oy + v1, ox + u0:ox + u1],
-                            dtype=cv2.CV_8U)
-        img[v0:v1, u0:u1] = inner
+        # _fill's work (clip, 1/16 px rounding, int32) once for the three outlines, the
+        # clip only where it changes anything (vertices far off the image)
+        shifted = px - np.array([[float(pu0)], [float(pv0)]])
+        lo, hi, _, _ = cv2.minMaxLoc(px)
+        lim = 8.0 * max(self.camera.width, self.camera.height)
+        if lo - max(pu0, pv0) < -lim or hi - min(pu0, pv0) > lim:
+            np.clip(shifted, -lim, lim, out=shifted)
+        shifted *= 1 << _SHIFT
+        pts = np.rint(shifted).T.astype(np.int32, order="C")  # (N, 2)
+        for (a, b), level in zip(self._spans, self._levels(), strict=True):
+            if level is not None:
+                cv2.fillPoly(patch, [pts[a:b].reshape(-1, 1, 2)], level, cv2.LINE_AA, _SHIFT)
+        self._paste(patch, win, frame)
         return img
 
+    def _levels(self) -> tuple[int | None, int, int]:
+        """Grey levels of the three outlines (None: not drawn)."""
+        s = self.settings
+        return (int(s.robot_level) if s.robot_radius_m > 0 else None, int(s.marker_level),
+                int(s.robot_level))
+
+    def _window(self, bu0: float, bv0: float, bu1: float, bv1: float,
+                shape: tuple[int, ...]) -> tuple[tuple[int, int, int, int],
+                                                 tuple[int, int, int, int]] | None:
+        """The redrawn window ``(u0, v0, u1, v1)`` around the robot's bounding box [px] and
+        the patch ``(pu0, pv0, pu1, pv1)`` around it, larger by the blur margin; None if
+        the window is empty (the robot out of view)."""
+        h, w = shape
+        pad = self._margin + 2
+        u0 = max(math.floor(bu0) - pad, 0)
+        v0 = max(math.floor(bv0) - pad, 0)
+        u1 = min(math.ceil(bu1) + pad + 1, w)
+        v1 = min(math.ceil(bv1) + pad + 1, h)
+        if u1 <= u0 or v1 <= v0:
+            return None
+        e = self._margin
+        return (u0, v0, u1, v1), (max(u0 - e, 0), max(v0 - e, 0), min(u1 + e, w),
+                                  min(v1 + e, h))
+
+    def _paste(self, patch: NDArray, win: tuple[tuple[int, int, int, int],
+                                                 tuple[int, int, int, int]],
+               frame: Frame) -> None:
+        """Blur the redrawn patch and write its inner part into the frame, with the frame's
+        noise window."""
+        (u0, v0, u1, v1), (pu0, pv0, _, _) = win
+        inner = self._blur(patch)[v0 - pv0:v1 - pv0, u0 - pu0:u1 - pu0]
+        dst = frame.pixels[v0:v1, u0:u1]
+        if frame.noise_at is None:
+            dst[...] = inner
+            return
+        oy, ox = frame.noise_at
+        cv2.add(inner, self._noise_up[oy + v0:oy + v1, ox + u0:ox + u1], dst=dst)
+        cv2.subtract(dst, self._noise_down[oy + v0:oy + v1, ox + u0:ox + u1], dst=dst)
+
+    def _draw_nonfinite(self, px: NDArray, frame: Frame) -> NDArray:
+        """:meth:`draw` for outlines with non-finite vertices: each outline filled with its
+        finite vertices (:meth:`_fill`), nothing drawn if the outer outline has any."""
+        s, m = self.settings, self.marker
+        img = frame.pixels
+        a, b = self._spans[0] if s.robot_radius_m >= m.radius_m else self._spans[1]
+        bpx = px[:, a:b]
+        if not np.all(np.isfinite(bpx)):
+            return img
+        win = self._window(*bpx.min(axis=1).tolist(), *bpx.max(axis=1).tolist(), img.shape)
+        if win is None:
+            return img
+        pu0, pv0, pu1, pv1 = win[1]
+        patch = self._raw[pv0:pv1, pu0:pu1].copy()
+        for (a, b), level in zip(self._spans, self._levels(), strict=True):
+            if level is not None:
+                self._fill(patch, px[:, a:b].T, level, (pu0, pv0))
+        self._paste(patch, win, frame)
+        return img
+
+    def _project_outlines(self, x: float, y: float, hx: float, hy: float) -> NDArray:
+        """Pixels of the three outlines, the marker centred at ``(x, y)`` and the hole at
+        ``(hx, hy)`` in ``pool`` [m]: shape (2, N), rows u, v [px] (NaN if the marker plane
+        is not in front of the camera). The model of :meth:`CameraModel.project` (agreeing
+        to rounding, ~1e-11 px) at a fraction of its cost for these few hundred points."""
+        d = self._depth
+        if not d > 1e-9:
+            return np.full(self._outline_n.shape, np.nan)
+        c, R = self._center, self._R_cw
+        (r00, r01, _), (r10, r11, _), _ = R
+        dx, dy = x - c[0], y - c[1]
+        hdx, hdy = hx - c[0], hy - c[1]
+        cen = np.array([[(r00 * dx + r01 * dy) / d, (r00 * hdx + r01 * hdy) / d],
+                        [(r10 * dx + r11 * dy) / d, (r10 * hdx + r11 * hdy) / d]])
+        U = self._outline_n
+        split = self._spans[2][0]
+        xy = np.empty_like(U)
+        np.add(U[:, :split], cen[:, :1], out=xy[:, :split])
+        np.add(U[:, split:], cen[:, 1:], out=xy[:, split:])
+        return self.camera.normalized_to_pixels(xy)
+
     @staticmethod
-    def _pose(pose: ArrayLike) -> NDArray:
-        p = np.asarray(pose, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
+    def _pose(pose: ArrayLike) -> tuple[float, float, float]:
+        if type(pose) is np.ndarray and pose.shape == (3,) and pose.dtype == np.float64:
+            x, y, th = pose.tolist()  # (e.g. the simulator's state slice: no conversion)
+        else:
+            p = np.asarray(pose, dtype=float)
+            if p.shape != (3,):
+                raise ValueError(f"pose must be a finite [x, y, theta], got {pose!r}")
+            x, y, th = p.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
             raise ValueError(f"pose must be a finite [x, y, theta], got {pose!r}")
-        return p
+        return x, y, th
 
     def render(self, pose: ArrayLike, noise: bool = True,
                out: NDArray | None = None) -> NDArray:
