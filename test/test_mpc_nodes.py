@@ -275,6 +275,12 @@ def test_controller_answers_odometry_and_zeroes_on_stale(node_procs, ros_domain)
         start = stamp_to_ns(trajs[0].header.stamp)
         ref = make_trajectory("pool_line", speed=0.2)
 
+        # stamped before the epoch: no wrench can carry the stamp, so it is dropped (and
+        # counted); the controller stays up for what follows
+        neg = _odom(0, ref.x0)
+        neg.header.stamp.sec = -3
+        odom.publish(neg)
+
         # before the start: zero wrench carrying the odometry's stamp; repeated (later stamps,
         # still before the start) until the controller's diagnostics show it has the
         # reference too: this client receiving the latched reference does not mean it has

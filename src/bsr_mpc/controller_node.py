@@ -91,6 +91,8 @@ __all__ = ["CONTROLLER_NODE_PARAMS", "NODE_NAME", "ControllerNode", "ControllerN
 
 NODE_NAME = "controller"
 _NS = 1_000_000_000
+#: Stamps a wrench can carry: builtin_interfaces/Time seconds are int32 [ns].
+_STAMP_LIMIT_NS = 2**31 * _NS
 CONTROLLER_TYPES = ("improved", "traditional", "backstepping", "open_loop")
 
 #: Parameters of the controller node (besides mpc.*, backstepping.*, model.* and limits.*).
@@ -212,6 +214,8 @@ class ControllerNode(Node):
     def _on_odom(self, raw: bytes) -> None:
         try:
             odom = odometry_from_cdr(raw)
+            if not 0 <= odom.stamp_ns < _STAMP_LIMIT_NS:  # a wrench could not carry it
+                raise ValueError(f"stamp {odom.stamp_ns} ns is outside [0, 2^31) s")
         except ValueError as exc:  # not even a stamp to answer with
             self.counts["invalid_odometry"] += 1
             self.get_logger().warning(f"unreadable odometry dropped: {exc}",
