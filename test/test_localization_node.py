@@ -126,6 +126,12 @@ def test_fixes_and_odometry_follow_a_rendered_pose_sequence(ros_domain, node_pro
         pub_img, pub_info, pub_imu = _camera_publishers(client)
         client.wait_for_publishers("odom")
         info = _camera_info(cam)
+        # a first frame stamped before the epoch is refused (no odometry could carry its
+        # stamp): no odometry for it, and the node goes on
+        neg = _image(0, renderer.render(_pose(0), noise=False))
+        neg.header.stamp.sec = -7
+        pub_img.publish(neg)
+        client.spin_for(0.3)
 
         for k in range(N):
             pose = _pose(k)

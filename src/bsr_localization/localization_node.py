@@ -79,6 +79,8 @@ __all__ = ["LOCALIZATION_NODE_PARAMS", "NODE_NAME", "LocalizationNode",
 
 NODE_NAME = "localization"
 _IMU_BUFFER = 2000
+#: Stamps the odometry can carry: builtin_interfaces/Time seconds are int32 [ns].
+_STAMP_LIMIT_NS = 2**31 * 1_000_000_000
 #: In sim-time (lockstep) mode an image waits at least this long for its IMU reading [s]
 #: (as long as the simulator's default lockstep wait: graph stalls of over 1 s were seen here).
 _LOCKSTEP_IMU_WAIT_S = 5.0
@@ -384,6 +386,8 @@ class LocalizationNode(Node):
     def _on_image_raw(self, raw: bytes) -> None:
         try:
             view = image_from_cdr(raw)
+            if not 0 <= view.stamp_ns < _STAMP_LIMIT_NS:  # the odometry could not carry it
+                raise ValueError(f"stamp {view.stamp_ns} ns is outside [0, 2^31) s")
         except ValueError as exc:
             self.counts["bad_images"] += 1
             self._last_problem = f"image rejected: {exc}"
