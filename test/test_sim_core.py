@@ -12,7 +12,7 @@ from bsr_model.config import ConfigError
 from bsr_model.dynamics import ModelDivergence, rk4_step
 from bsr_model.params import ModelParams
 from bsr_sim.sim_core import SimNodeSettings, SimSettings, Simulator, wrap_angle
-from bsr_thrusters.geometry import DEFAULT_LEVER_ARM_M
+from bsr_thrusters.geometry import DEFAULT_LEVER_ARM_M, ThrusterGeometry
 
 QUIET = SimSettings(yaw_noise_std_rad=0.0, yaw_rate_noise_std_radps=0.0)
 
@@ -205,6 +205,54 @@ def test_thrusts_are_clipped_to_each_thruster_range():
     assert np.array_equal(a.state, b.state)
     assert a.saturations == 2 and b.saturations == 0
     assert a.ground_truth().thrusts_n.tolist() == [3.0, 0.0, -3.0, 0.0]
+
+
+def bits(a) -> list[str]:
+    """Exact float representation (sign of zero and NaN included)."""
+    return [float(v).hex() for v in np.atleast_1d(np.asarray(a, dtype=float))]
+
+
+@pytest.mark.parametrize("drag", ["literal", "fossen"])
+def test_step_equals_the_plain_numpy_reference_bit_for_bit(drag):
+    # the reference is the step written with the public pieces (np.clip, the geometry's
+    # wrench, rk4_step, the current and wave read-outs), as the simulator had it before its
+    # plain-float fast path; one-way jets (t_min = 0) give thrusts of -0.0 to clip
+    p = ModelParams(drag=drag)
+    geo = ThrusterGeometry.from_flat({"thrusters.t_min_n": [0.0, -3.0, 0.0, -3.0],
+                                      "thrusters.t_max_n": [3.0, 3.0, 0.5, 3.0]})
+    settings = SimSettings(disturbance=True, seed=4, current_mean_mps=(0.01, -0.02),
+                           initial_state=(1.0, 1.0, -0.0, 0.0, -0.0), substeps=6)
+    sim = Simulator(p, settings, geo)
+    rng = np.random.default_rng(2)
+    x = np.array(settings.initial_state)
+    saturations = 0
+    for k in range(300):
+        t = rng.uniform(-0.8, 0.8, 4)
+        if k % 5 == 0:
+            t[rng.integers(0, 4)] = -0.0
+        if k % 7 == 0:
+            t[:] = 0.0
+        current, wave = sim.current(), sim.wave(k * p.T + 0.5 * p.T)
+        if k % 11 == 3:
+            tau = np.array([0.4, -0.01])
+            sim.make_step_wrench(tau)
+            clipped = np.full(4, np.nan)
+        else:
+            clipped = np.clip(t, geo.t_min, geo.t_max)
+            saturations += int(np.count_nonzero(clipped != t))
+            tau = geo.wrench(clipped)
+            sim.make_step(t)
+        x = rk4_step(x, tau + wave, p.T, p, 6)
+        x[0] += current[0] * p.T
+        x[1] += current[1] * p.T
+        gt = sim.ground_truth()
+        assert bits(sim.state) == bits(x) == bits(gt.state)
+        assert bits(gt.thrusts_n) == bits(clipped)
+        assert bits(gt.tau) == bits(tau)
+        assert bits(gt.current_mps) == bits(current) and bits(gt.wave) == bits(wave)
+        assert gt.k == sim.k == k + 1 and gt.t == sim.t
+        assert not gt.state.flags.writeable
+    assert sim.saturations == saturations > 0
 
 
 def test_bad_inputs_are_refused():

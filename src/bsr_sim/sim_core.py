@@ -394,6 +394,12 @@ class Simulator:
         self._k = 0
         self._x = np.array(s.initial_state, dtype=float)
         check_state(self._x, model, 0.0)
+        # the step's fast path: the envelope bound that check_state tests, the thruster
+        # ranges and the effectiveness matrix (model and geometry are frozen)
+        self._u_valid = model.envelope().u_valid
+        g = self.geometry
+        self._t_lo, self._t_hi = g.t_min.tolist(), g.t_max.tolist()
+        self._E = g.effectiveness()
         self._diverged: str | None = None
         self.saturations = 0  # thrust values clipped to a thruster's range
 
@@ -413,9 +419,10 @@ class Simulator:
                                                           s.wave_moment_rms_nm])
         else:
             self._current = np.zeros(2)
-        self._last = GroundTruth(0, 0.0, _ro(self._x), _ro(np.zeros(self.geometry.n)),
-                                 _ro(np.zeros(2)), _ro(np.zeros(2)), _ro(np.zeros(2)))
-        self._draw_imu()
+        self._last: GroundTruth | None = None  # built from _last_parts when asked for
+        self._last_parts: tuple[Any, ...] = (0, 0.0, self._x, np.zeros(self.geometry.n),
+                                             np.zeros(2), np.zeros(2), np.zeros(2))
+        self._draw_imu(float(self._x[2]), float(self._x[4]))
 
     # ------------------------------------------------------------------ read-outs
     @property
@@ -444,6 +451,9 @@ class Simulator:
 
     def ground_truth(self) -> GroundTruth:
         """True state at ``t`` and the inputs of the step that led there."""
+        if self._last is None:  # (built on demand: a step need not copy five arrays)
+            k, t, *arrays = self._last_parts
+            self._last = GroundTruth(k, t, *(_ro(a) for a in arrays))
         return self._last
 
     def wave(self, t: float) -> NDArray[np.float64]:
@@ -474,11 +484,18 @@ class Simulator:
         g = self.geometry
         if t.shape != (g.n,):
             raise ValueError(f"thrusts must have shape ({g.n},), got {t.shape}")
-        if not np.all(np.isfinite(t)):
-            raise ValueError(f"thrusts must be finite, got {t.tolist()}")
-        clipped = np.clip(t, g.t_min, g.t_max)
-        self.saturations += int(np.count_nonzero(clipped != t))
-        self._step(g.wrench(clipped), clipped)
+        values = t.tolist()
+        if not all(map(math.isfinite, values)):
+            raise ValueError(f"thrusts must be finite, got {values}")
+        # np.clip(t, t_min, t_max) in plain floats (its C comparisons, so -0.0 clipped at a
+        # bound of 0.0 gives 0.0 as there); a few numpy calls less per step
+        clipped_f = []
+        for v, lo, hi in zip(values, self._t_lo, self._t_hi, strict=True):
+            v_lo = v if v > lo else lo
+            clipped_f.append(v_lo if v_lo < hi else hi)
+        self.saturations += sum(a != b for a, b in zip(clipped_f, values, strict=True))
+        clipped = np.array(clipped_f)
+        self._step(self._E @ clipped, clipped)  # (ThrusterGeometry.wrench)
 
     def make_step_segments(self, segments: Sequence[tuple[float, ArrayLike]]) -> None:
         """One sample in which the thrusts change: ``segments`` = ``[(fraction, thrusts_n),
@@ -507,7 +524,7 @@ class Simulator:
         """Hold the wrench ``tau = [Fu N, Fr N*m]`` over one sample, bypassing the thrusters
         (for offline runs without allocation; ``ground_truth().thrusts_n`` is then NaN).
         Raises as :meth:`make_step`."""
-        w = np.asarray(tau, dtype=float)
+        w = np.array(tau, dtype=float)  # (a copy: ground_truth() may refer to it later)
         if w.shape != (2,) or not np.all(np.isfinite(w)):
             raise ValueError(f"tau must be 2 finite numbers [Fu, Fr], got {tau!r}")
         self._step(w, np.full(self.geometry.n, np.nan))
@@ -535,27 +552,29 @@ class Simulator:
                     x1 = rk4_step(x1, tau_i + wave, dt, self.model,
                                   max(1, math.ceil(s.substeps * frac)))
                     t0 += dt
-            x1[0] += current[0] * T
-            x1[1] += current[1] * T
-            check_state(x1, self.model, t_next)
+            x = x1.tolist()
+            x[0] += float(current[0]) * T
+            x[1] += float(current[1]) * T
+            if not (all(map(math.isfinite, x)) and abs(x[3]) <= self._u_valid):
+                check_state(np.array(x), self.model, t_next)  # raises, saying why
         except (ModelDivergence, ValueError, OverflowError, ZeroDivisionError) as exc:
             msg = str(exc) if isinstance(exc, ModelDivergence) else (
                 f"integration failed at t = {t_next:.2f} s ({type(exc).__name__}: {exc})")
             self._diverged = msg
             raise ModelDivergence(msg) from exc
-        self._x = x1
+        self._x = x1 = np.array(x)
         self._k += 1
-        self._last = GroundTruth(self._k, self.t, _ro(x1), _ro(thrusts), _ro(tau),
-                                 _ro(current), _ro(wave))
+        self._last = None
+        self._last_parts = (self._k, self.t, x1, thrusts, tau, current, wave)
         if s.disturbance:
             sd = s.current_std_mps * math.sqrt(1.0 - self._rho**2)
             self._current = (self._cur_mean + (current - self._cur_mean) * self._rho
                              + sd * self._rng_cur.standard_normal(2))
-        self._draw_imu()
+        self._draw_imu(x[2], x[4])
 
-    def _draw_imu(self) -> None:
+    def _draw_imu(self, theta: float, r: float) -> None:
         s = self.settings
-        n = self._rng_imu.standard_normal(2)
-        yaw = wrap_angle(float(self._x[2]) + s.yaw_bias_rad + s.yaw_noise_std_rad * n[0])
-        rate = float(self._x[4]) + s.yaw_rate_bias_radps + s.yaw_rate_noise_std_radps * n[1]
+        n0, n1 = self._rng_imu.standard_normal(2).tolist()
+        yaw = wrap_angle(theta + s.yaw_bias_rad + s.yaw_noise_std_rad * n0)
+        rate = r + s.yaw_rate_bias_radps + s.yaw_rate_noise_std_radps * n1
         self._imu = (yaw, rate)
