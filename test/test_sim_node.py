@@ -416,9 +416,16 @@ def test_thruster_command_parsing_maps_names_and_refuses_bad_commands():
     _, got, effort = joint_state_from_cdr(joint_state_cdr(
         5, ("thruster_3", "thruster_1", "thruster_4", "thruster_2"), [3.0, 1.0, 4.0, 2.0]))
     assert parse_thruster_command(got, effort, names).tolist() == [1.0, 2.0, 3.0, 4.0]
+    # (the usual command, names in the geometry's order: the short path)
+    _, got, effort = joint_state_from_cdr(joint_state_cdr(5, names, [1.0, -2.0, 0.5, -0.0]))
+    thrusts = parse_thruster_command(got, effort, names)
+    assert thrusts.dtype == np.float64 and [v.hex() for v in thrusts.tolist()] == [
+        v.hex() for v in (1.0, -2.0, 0.5, -0.0)]
     for g, e, what in ((names[:3], [0.0] * 3, "missing thruster"),
                        (names + ("thruster_1",), [0.0] * 5, "duplicate names"),
                        (names, [0.0] * 3, "4 names but 3 efforts"),
-                       (names, [0.0, math.nan, 0.0, 0.0], "non-finite thrust")):
+                       (names[:3], [0.0] * 4, "3 names but 4 efforts"),
+                       (names, [0.0, math.nan, 0.0, 0.0], "non-finite thrust"),
+                       (list(names), [0.0, 0.0, math.inf, 0.0], "non-finite thrust")):
         with pytest.raises(ValueError, match=what):
             parse_thruster_command(g, e, names)

@@ -34,6 +34,7 @@ an ERROR diagnostic and exits 1 with the reason.
 from __future__ import annotations
 
 import array
+import math
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -55,8 +56,8 @@ from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
     ns_to_stamp,
-    quaternion_msg,
     stamp_to_ns,
+    yaw_to_quaternion,
 )
 from bsr_ros.node_main import EXIT_FAILURE, NodeExit, run
 from bsr_ros.params import declare_and_validate
@@ -82,6 +83,11 @@ def parse_thruster_command(got: Sequence[str], effort: Sequence[float],
     ValueError
         Names missing or duplicated, efforts missing or not finite.
     """
+    if len(got) == len(names) == len(effort) and tuple(got) == names:
+        # the usual command: the geometry's names in its order (so no duplicates)
+        thrusts = np.array(effort, dtype=float)
+        if all(map(math.isfinite, thrusts.tolist())):
+            return thrusts
     got = list(got)
     effort = list(effort)
     if len(got) != len(effort):
@@ -205,10 +211,16 @@ class SimNode(Node):
         values = declare_and_validate(self, specs + self._camera.specs())
         self.model = ModelParams.from_flat(values)
         self.settings = SimSettings.from_flat(values)
-        # the IMU's constant covariances, as float64 arrays (the message setters' fast path)
-        self._imu_cov = tuple(np.diag([_VAR_FLOOR, _VAR_FLOOR, max(std**2, _VAR_FLOOR)]).ravel()
-                              for std in (self.settings.yaw_noise_std_rad,
-                                          self.settings.yaw_rate_noise_std_radps))
+        # one Imu message, its constant fields set once: each step sets the stamp, the
+        # orientation and the rate (publishing serializes it, so reusing it is safe; a new
+        # message per step took ~30 us of the critical path)
+        imu = self._imu = Imu()
+        imu.header.frame_id = "base_link"
+        imu.orientation_covariance, imu.angular_velocity_covariance = (
+            np.diag([_VAR_FLOOR, _VAR_FLOOR, max(std**2, _VAR_FLOOR)]).ravel()
+            for std in (self.settings.yaw_noise_std_rad,
+                        self.settings.yaw_rate_noise_std_radps))
+        imu.linear_acceleration_covariance[0] = -1.0  # not measured
         self.run_settings = rs = SimNodeSettings.from_flat(values)
         self.geometry = ThrusterGeometry.from_flat(values)
         use_sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -284,14 +296,11 @@ class SimNode(Node):
     def _publish_measurements(self) -> None:
         stamp = self._stamp()
         yaw, rate = self.sim.imu()
-        imu = Imu()
+        imu = self._imu
         imu.header.stamp = stamp
-        imu.header.frame_id = "base_link"
-        imu.orientation = quaternion_msg(yaw)
-        imu.orientation_covariance = self._imu_cov[0]
+        q = imu.orientation
+        q.x, q.y, q.z, q.w = yaw_to_quaternion(yaw)
         imu.angular_velocity.z = rate
-        imu.angular_velocity_covariance = self._imu_cov[1]
-        imu.linear_acceleration_covariance[0] = -1.0  # not measured
         self._pub_imu.publish(imu)
         # the image next (the loop waits for it), the ground truth (observers only) last
         if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
