@@ -124,6 +124,31 @@ def test_pixel_to_pool_inverts_project_over_the_image(table2: bool) -> None:
         np.testing.assert_allclose(back, px, atol=1e-6)
 
 
+def test_tabulated_whole_pixels_equal_the_solve_and_invert_opencvs_projection() -> None:
+    """After tabulate_pixels, whole pixels are looked up: the same rays as the iterative
+    solve (to 1e-12), and projected back by the forward model (checked against hand-decoded
+    pixels and OpenCV above) to within 1e-8 px; fractional pixels, pixels outside the image
+    and non-finite input take the old path unchanged."""
+    cam = CameraModel()
+    exact = CameraModel()
+    cam.tabulate_pixels()
+    rng = np.random.default_rng(5)
+    w, h = cam.width, cam.height
+    whole = np.vstack([rng.integers(0, [w, h], size=(400, 2)),
+                       [[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]]]).astype(float)
+    for z in (0.0, 0.4, 1.0):
+        got = cam.pixel_to_pool(whole, z)
+        np.testing.assert_allclose(got, exact.pixel_to_pool(whole, z), rtol=0, atol=1e-12)
+        back = exact.project(np.column_stack([got, np.full(len(got), z)]))
+        np.testing.assert_allclose(back, whole, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(cam.undistort_normalized(whole), exact.undistort_normalized(whole),
+                               rtol=0, atol=1e-13)
+    others = np.vstack([whole[:50] + 0.25, [[-1.0, 3.0], [w, 3.0], [3.0, h]]])
+    np.testing.assert_array_equal(cam.pixel_to_pool(others), exact.pixel_to_pool(others))
+    with pytest.raises(ValueError, match="finite"):
+        cam.pixel_to_pool([[np.nan, 3.0]])
+
+
 def test_undistortion_needs_more_than_opencv_default_iterations() -> None:
     # OpenCV's default criteria stop after 5 iterations; near Table 2's field corners that is
     # visibly wrong, which is why the model iterates to convergence.

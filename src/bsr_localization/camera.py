@@ -368,6 +368,9 @@ class CameraModel:
         #: Camera centre in pool [m].
         self.center = np.array([s.position_m[0], s.position_m[1], s.height_m])
         self._rvec, _ = cv2.Rodrigues(self.R_cw)
+        self._pixel_table: NDArray | None = None  # see tabulate_pixels
+        self._ray_table: NDArray | None = None
+        self._table_limit = np.zeros(2, dtype=np.intp)
         self._R_cw_rows = self.R_cw.tolist()  # plain floats for project_point
         self._center_f = self.center.tolist()
         self._dist_f = self.dist.tolist()
@@ -509,7 +512,8 @@ class CameraModel:
         """Ideal (undistorted) normalized coordinates ``(x/z, y/z)`` of distorted pixels.
 
         ``cv2.undistortPoints`` with tight criteria gives the start, three Newton steps on the
-        exact distortion model polish it; rows that do not converge to 1e-9 are NaN.
+        exact distortion model polish it; rows that do not converge to 1e-9 are NaN. After
+        :meth:`tabulate_pixels`, whole pixels inside the image are looked up.
 
         Parameters
         ----------
@@ -520,7 +524,50 @@ class CameraModel:
         -------
         ndarray, shape (N, 2)
         """
-        px = self._points(pixels, 2, "pixels").copy()
+        at = self._table_index(pixels)
+        if at is not None:
+            return self._pixel_table[at]  # type: ignore[index]
+        return self._undistort_exact(self._points(pixels, 2, "pixels"))
+
+    def _table_index(self, pixels: ArrayLike) -> tuple[NDArray, NDArray] | None:
+        """``(rows, columns)`` into the pixel tables if every pixel is a whole pixel of the
+        image and the tables exist, else None."""
+        if self._pixel_table is None:
+            return None
+        px = np.asarray(pixels, dtype=float)
+        if px.ndim != 2 or px.shape[1] != 2 or px.shape[0] == 0:
+            return None
+        ip = px.astype(np.intp)
+        if not (ip == px).all() or ip.min() < 0 or not (ip < self._table_limit).all():
+            return None
+        return ip[:, 1], ip[:, 0]
+
+    def tabulate_pixels(self) -> None:
+        """Tabulate :meth:`undistort_normalized` at every whole pixel of the image.
+
+        Contour vertices from ``cv2.findContours`` are whole pixels; with the table their
+        undistortion (and :meth:`pixel_to_pool`) is a lookup instead of an iterative solve
+        (about 10 us against 250 us for a marker's ~100 vertices on this project's 2-core
+        machine). The table holds the same solution to within ~1e-13 in normalized
+        coordinates (the solve's last Newton step is taken for a batch at a time). Building
+        it takes about 0.5 s and ``40 * width * height`` bytes (15 MB at 740 x 500: the
+        normalized coordinates and the viewing rays); other pixels are solved as before.
+        """
+        h, w = self.height, self.width
+        u = np.arange(w, dtype=float)
+        table = np.empty((h, w, 2))
+        for v in range(h):
+            table[v] = self._undistort_exact(np.column_stack([u, np.full(w, float(v))]))
+        rays = np.empty((h, w, 3))
+        for v in range(h):  # viewing rays in pool axes, as pixel_to_pool forms them
+            rays[v] = np.column_stack([table[v], np.ones(w)]) @ self.R_wc.T
+        table.setflags(write=False)
+        rays.setflags(write=False)
+        self._pixel_table, self._ray_table = table, rays
+        self._table_limit = np.array([w, h])
+
+    def _undistort_exact(self, px: NDArray) -> NDArray:
+        px = px.copy()
         s = self.settings
         yd = (px[:, 1] - s.cy) / s.fy
         px[:, 0] -= s.skew * yd
@@ -563,8 +610,12 @@ class CameraModel:
         if not math.isfinite(z) or z >= self.center[2] - 1e-6:
             raise ValueError(f"plane_z = {plane_z} must be finite and below the camera "
                              f"({self.center[2]} m)")
-        xy = self.undistort_normalized(pixels)
-        rays = np.column_stack([xy, np.ones(xy.shape[0])]) @ self.R_wc.T
+        at = self._table_index(pixels)
+        if at is not None:
+            rays = self._ray_table[at]  # type: ignore[index]
+        else:
+            xy = self.undistort_normalized(pixels)
+            rays = np.column_stack([xy, np.ones(xy.shape[0])]) @ self.R_wc.T
         s = (z - self.center[2]) / rays[:, 2]
         return self.center[:2] + s[:, None] * rays[:, :2]
 

@@ -203,6 +203,7 @@ class LocalizationNode(Node):
             {k: v for k, v in values.items() if k in _FILTER_NAMES})
         self.base_camera = CameraSettings.from_flat(values)
         self.camera = CameraModel(self.base_camera)
+        self.camera.tabulate_pixels()  # contour vertices are looked up (0.5 s)
         self.detection = DetectionSettings.from_flat(values)
         self.marker = MarkerGeometry.from_flat(values)
         self.ekf = PoseEKF(self.filter_settings, ModelParams.from_flat(values))
@@ -297,6 +298,7 @@ class LocalizationNode(Node):
             return
         if cam != self.camera.settings:
             self.camera = CameraModel(cam)
+            self.camera.tabulate_pixels()  # contour vertices are looked up (0.5 s)
             self.get_logger().info(f"camera intrinsics from camera_info: fx {cam.fx}, fy "
                                    f"{cam.fy}, cx {cam.cx}, cy {cam.cy}, "
                                    f"{cam.image_width}x{cam.image_height}")
