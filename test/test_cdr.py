@@ -254,3 +254,30 @@ def test_image_from_cdr_reads_rclpys_serialization_without_copying():
         image_from_cdr(raw[:-2])
     with pytest.raises(ValueError, match="CDR"):
         image_from_cdr(b"\x12\x34\x00\x00" + raw[4:])
+
+
+def test_restamp_cdr_is_rclpys_serialization_with_the_new_stamp():
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import CameraInfo
+
+    from bsr_ros.cdr import restamp_cdr
+
+    info = CameraInfo()
+    info.header.frame_id = "camera"
+    info.height, info.width, info.distortion_model = 500, 740, "plumb_bob"
+    info.d = [0.1, -0.2, 0.001, 0.002, 0.03]
+    info.k = [float(v) for v in range(9)]
+    template = serialize_message(info)
+    for stamp in (0, 1, 123_456_789_012, (2**31 - 1) * 10**9 + 999_999_999):
+        info.header.stamp.sec, info.header.stamp.nanosec = divmod(stamp, 10**9)
+        raw = restamp_cdr(template, stamp)
+        assert deserialize_message(raw, CameraInfo) == info
+        assert raw == serialize_message(info)
+        clk = Clock()
+        clk.clock.sec, clk.clock.nanosec = divmod(stamp, 10**9)
+        assert restamp_cdr(serialize_message(Clock()), stamp) == serialize_message(clk)
+    for bad in (-1, 2**31 * 10**9):
+        with pytest.raises(ValueError, match="stamp"):
+            restamp_cdr(template, bad)
+    with pytest.raises(ValueError, match="little-endian"):
+        restamp_cdr(b"\x00\x00\x00\x00" + template[4:], 0)

@@ -30,7 +30,8 @@ from .convert import DIAG_LEVELS, _cov6, _finite_state, _fmt, quaternion_to_yaw,
 
 __all__ = ["CdrReader", "ImageView", "OdometryView", "diagnostic_array_cdr", "image_from_cdr",
            "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr", "odometry_from_cdr",
-           "pose_with_covariance_stamped_cdr", "wrench_from_cdr", "wrench_stamped_cdr"]
+           "pose_with_covariance_stamped_cdr", "restamp_cdr", "wrench_from_cdr",
+           "wrench_stamped_cdr"]
 
 _NS = 1_000_000_000
 _LE_HEADER = b"\x00\x01\x00\x00"
@@ -408,3 +409,33 @@ def image_from_cdr(raw: bytes) -> ImageView:
     n = rd.count(1)
     data = memoryview(raw)[rd.o:rd.o + n]
     return ImageView(stamp, frame_id, height, width, encoding, big, step, data)
+
+
+def restamp_cdr(template: bytes, stamp_ns: int) -> bytes:
+    """A copy of a serialized message with a new leading stamp.
+
+    For a little-endian plain-CDR message whose first field is a ``builtin_interfaces/Time``
+    (a ``std_msgs/Header``'s stamp, or a ``rosgraph_msgs/Clock``): the bytes of
+    ``rclpy.serialization.serialize_message`` of the same message with that stamp. Used for
+    messages that differ only by their stamp from one publication to the next (the
+    simulator's ``camera/camera_info`` and ``/clock``).
+
+    Parameters
+    ----------
+    template : bytes
+        The serialized message (any stamp).
+    stamp_ns : int
+        The new stamp [ns], in ``[0, 2^31)`` s.
+
+    Raises
+    ------
+    ValueError
+        Not little-endian plain CDR, too short, or a stamp out of range.
+    """
+    if len(template) < 12 or template[:2] != _LE_HEADER[:2]:
+        raise ValueError("template must be a little-endian plain CDR message with a stamp")
+    stamp_ns = int(stamp_ns)
+    sec, nsec = divmod(stamp_ns, _NS)
+    if not 0 <= sec < 2**31:
+        raise ValueError(f"stamp must be in [0, 2^31) s, got {stamp_ns} ns")
+    return template[:4] + _STAMP.pack(sec, nsec) + template[12:]

@@ -45,13 +45,14 @@ from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image, Imu, JointState
 
 from bsr_model.config import ConfigError, Param
 from bsr_model.dynamics import ModelDivergence
 from bsr_model.params import MODEL_PARAMS, ModelParams
-from bsr_ros.cdr import joint_state_from_cdr, odometry_cdr
+from bsr_ros.cdr import joint_state_from_cdr, odometry_cdr, restamp_cdr
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -143,8 +144,10 @@ class CameraSeam:
         marker = self._det.MarkerGeometry.from_flat(values)
         render = self._render.RenderSettings.from_flat(values)
         self._renderer = self._render.TopDownRenderer(camera, marker, render, seed=seed)
-        self._info = CameraInfo(**camera.to_camera_info())
-        self._info.header.frame_id = "camera"
+        info = CameraInfo(**camera.to_camera_info())
+        info.header.frame_id = "camera"
+        # serialized once; each frame's copy differs only by its stamp (bsr_ros.cdr)
+        self._info_cdr = serialize_message(info)
         self._pub_image = node.create_publisher(Image, "camera/image_raw", sensor_qos(2))
         # two image messages, rendered into in place and used in turn: publishing copies a
         # message, so a frame needs no new array, no tobytes() and no array.array conversion;
@@ -178,7 +181,7 @@ class CameraSeam:
         key = stamp_to_ns(stamp)
         if self._last is not None and self._last[0] == key:
             self._pub_image.publish(self._last[1])
-            self._pub_info.publish(self._info)
+            self._pub_info.publish(restamp_cdr(self._info_cdr, key))
             return
         if self._next is None:
             self.prepare_next()
@@ -186,9 +189,8 @@ class CameraSeam:
         self._renderer.draw(state[:3], self._next)
         self._next = None
         msg.header.stamp = stamp
-        self._info.header.stamp = stamp
         self._pub_image.publish(msg)
-        self._pub_info.publish(self._info)
+        self._pub_info.publish(restamp_cdr(self._info_cdr, key))
         self._last = (key, msg)
         self._slot = 1 - self._slot
 
@@ -242,6 +244,7 @@ class SimNode(Node):
         self._pub_gt = self.create_publisher(Odometry, "sim/ground_truth", sensor_qos(200))
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics",
                                                diagnostics_qos())
+        self._clock_cdr = serialize_message(ClockMsg())  # restamped for each step
         self._pub_clock = (self.create_publisher(ClockMsg, "/clock", clock_qos())
                            if self._lockstep else None)
         # serialized (bsr_ros.cdr reads stamp, names and efforts off the bytes: rclpy's
@@ -312,9 +315,7 @@ class SimNode(Node):
             # /clock last: each of its subscribers (every node) wakes up for it, which would
             # otherwise hold up the image; the nodes act on the measurements' stamps, and
             # their watchdogs run on the steady clock (DESIGN.md, Time)
-            clk = ClockMsg()
-            clk.clock = stamp
-            self._pub_clock.publish(clk)
+            self._pub_clock.publish(restamp_cdr(self._clock_cdr, stamp_to_ns(stamp)))
         if self._camera_on and self._lockstep:
             # the next frame's pose-free part now, while the loop computes the command (in
             # real time once the command came: then it does not compete with the loop)
