@@ -136,6 +136,55 @@ def test_messages_timer_service_and_entity_changes(pair: _Pair) -> None:
     assert pair.error is None
 
 
+def test_services_and_qos_events_are_served_within_the_cold_period(pair: _Pair) -> None:
+    """Services and QoS event handlers are waited on only every cold_period_s (0.1 s): a
+    parameter request is still answered within about that while messages keep the loop busy
+    (200 Hz) and while nothing else wakes it, and an incompatible-QoS event still reaches
+    its callback."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+    from rclpy.qos import DurabilityPolicy
+
+    node = pair.node
+    got: list[int] = []
+    events: list[object] = []
+    node.create_subscription(Int32, "lean_hot", lambda m: got.append(m.data), QOS)
+    # a transient-local subscription cannot match a volatile publisher: an event
+    node.create_subscription(
+        Int32, "lean_event", lambda m: None,
+        QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.TRANSIENT_LOCAL),
+        event_callbacks=SubscriptionEventCallbacks(incompatible_qos=events.append))
+    node.declare_parameter("answer", 7)
+    assert pair.spinner.cold_period_s == 0.1
+    pair.start()
+    pub = pair.peer.create_publisher(Int32, "lean_hot", QOS)
+    pair.wait_for(lambda: pub.get_subscription_count() >= 1, 10.0, "the subscription")
+    cli = pair.peer.create_client(GetParameters, "/lean_under_test/get_parameters")
+    pair.wait_for(cli.service_is_ready, 10.0, "the parameter service")
+    for busy in (True, False):
+        delays = []
+        for _ in range(5):
+            t0 = time.monotonic()
+            fut = cli.call_async(GetParameters.Request(names=["answer"]))
+            k = 0
+            while not fut.done():
+                assert time.monotonic() - t0 < 5.0, "no parameter reply within 5 s"
+                if busy:
+                    pub.publish(Int32(data=k))
+                    k += 1
+                pair.exe.spin_once(timeout_sec=0.005)
+            delays.append(time.monotonic() - t0)
+            assert fut.result().values[0].integer_value == 7
+        print(f"parameter replies {'while busy' if busy else 'idle'}: "
+              f"{[round(d * 1e3, 1) for d in delays]} ms")
+        # one cold period, plus the peer's own polling and this machine's scheduling
+        assert sorted(delays)[2] < 0.1 + 0.15, delays
+    assert got  # the hot messages were served meanwhile
+    pair.peer.create_publisher(Int32, "lean_event", QOS)
+    pair.wait_for(lambda: events, 10.0, "the incompatible-QoS event")
+    assert pair.error is None
+
+
 def test_coroutine_callback_runs_to_completion(pair: _Pair) -> None:
     done: list[int] = []
 

@@ -11,6 +11,9 @@ hop's 0.3 ms (``bench/rclpy_floor.py --lean``).
 clients, guard conditions, waitables such as the QoS event handlers) with one reused wait set,
 rebuilt only when the node's entities change, and calls each ready callback directly on the
 spinning thread, one message per ready subscription per wake-up, timers first, as rclpy does.
+Services and QoS event handlers, which no loop message waits for, are in the wait only every
+``cold_period_s`` (0.1 s): every entity in a wait costs each wake-up of a node at 20 Hz x 5
+messages.
 What it does not do: callback groups and several threads (every BSR node is single-threaded
 by design), and tasks or futures handed to an executor (no BSR node uses them; a callback
 that is a coroutine function is run to completion on the spot, without awaiting anything
@@ -20,6 +23,8 @@ else).
 from __future__ import annotations
 
 import inspect
+import math
+import time
 from typing import Any
 
 __all__ = ["LeanSpinner", "spin"]
@@ -50,11 +55,24 @@ class LeanSpinner:
         Register a guard condition with rclpy's signal handler, so that Ctrl-C / SIGTERM
         wake a blocked wait at once (default True; only possible in the main thread's
         process-wide handler, which every node process has).
+    cold_period_s : float, optional
+        Services (the parameter services) and QoS event handlers are waited on at least
+        this often [s] (default 0.1, steady clock), not at every wake-up: subscriptions,
+        timers, guard conditions and clients are. A wait on a node's ~35 entities took
+        ~200 us here, on its ~8 hot ones ~120 us; a parameter request or a QoS event is
+        then served within ``cold_period_s``.
     """
 
-    def __init__(self, node: Any, sigint: bool = True) -> None:
+    def __init__(self, node: Any, sigint: bool = True, cold_period_s: float = 0.1) -> None:
+        from rclpy.event_handler import EventHandler
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
+        if not cold_period_s > 0.0:
+            raise ValueError(f"cold_period_s must be > 0 s, got {cold_period_s!r}")
+        self.cold_period_s = float(cold_period_s)
+        self._cold_due = -math.inf  # the first wait serves everything
+        self._event_handler = EventHandler
+        self._hot_waitables: tuple = ()
         self._rclpy = _rclpy
         self.node = node
         self.context = node.context
@@ -94,6 +112,8 @@ class LeanSpinner:
             self._ws = self._rclpy.WaitSet(n_subs, n_gc, n_tmr, n_cli, n_srv, n_ev,
                                            self.context.handle)
             self._key, self._entities = key, ents
+            self._hot_waitables = tuple(w for w in waitables
+                                        if not isinstance(w, self._event_handler))
         return self._entities
 
     def spin_once(self, timeout_sec: float | None = None) -> None:
@@ -109,6 +129,13 @@ class LeanSpinner:
         if not self.context.ok():
             raise ExternalShutdownException()
         subs, timers, services, clients, guards, waitables = self._wait_set()
+        now = time.monotonic()
+        if now >= self._cold_due:  # this wait serves everything
+            self._cold_due = now + self.cold_period_s
+        else:  # only the hot entities, and not past the next full wait
+            services, waitables = (), self._hot_waitables
+            left = self._cold_due - now
+            timeout_sec = left if timeout_sec is None else min(timeout_sec, left)
         ws = self._ws
         ws.clear_entities()
         for s in subs:
