@@ -256,7 +256,7 @@ def test_image_from_cdr_reads_rclpys_serialization_without_copying():
         image_from_cdr(b"\x12\x34\x00\x00" + raw[4:])
 
 
-def test_restamp_cdr_is_rclpys_serialization_with_the_new_stamp():
+def test_restamp_cdr_is_the_message_with_the_new_stamp():
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import CameraInfo
 
@@ -272,7 +272,10 @@ def test_restamp_cdr_is_rclpys_serialization_with_the_new_stamp():
         info.header.stamp.sec, info.header.stamp.nanosec = divmod(stamp, 10**9)
         raw = restamp_cdr(template, stamp)
         assert deserialize_message(raw, CameraInfo) == info
-        assert raw == serialize_message(info)
+        # only the stamp changed (rclpy leaves padding bytes unset, so a fresh serialization
+        # may differ from the template there)
+        assert len(raw) == len(template) and raw[12:] == template[12:]
+        assert raw[4:12] == struct.pack("<iI", *divmod(stamp, 10**9))
         clk = Clock()
         clk.clock.sec, clk.clock.nanosec = divmod(stamp, 10**9)
         assert restamp_cdr(serialize_message(Clock()), stamp) == serialize_message(clk)
