@@ -535,8 +535,8 @@ class CameraModel:
         if self._pixel_table is None:
             return None
         px = np.asarray(pixels, dtype=float)
-        if px.ndim != 2 or px.shape[1] != 2 or px.shape[0] == 0:
-            return None
+        if px.ndim != 2 or px.shape[1] != 2 or px.shape[0] == 0 or not np.isfinite(px).all():
+            return None  # (the solve names what is wrong with non-finite pixels)
         ip = px.astype(np.intp)
         if not (ip == px).all() or ip.min() < 0 or not (ip < self._table_limit).all():
             return None
