@@ -1,6 +1,8 @@
 """BSR model: integrator vs solve_ivp, envelope, linearization vs finite differences, ZOH vs expm,
 forward Euler instability, parameter validation."""
 
+import math
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -110,3 +112,37 @@ def test_parameter_validation_names_the_key(tmp_path):
     wrong.write_text("/**:\n  ros__parameters:\n    limits:\n      fu_max: fast\n")
     with pytest.raises(ConfigError, match="limits.fu_max"):
         ModelParams.from_yaml(wrong)
+
+
+def _rk4_step_reference(x, tau, dt, p, substeps=10):
+    """rk4_step as it was written before its stages were inlined (a call of f per stage)."""
+    def f_(th, u, r):
+        return (u * math.cos(th), u * math.sin(th), r,
+                (tau[0] - (p.b2 * u + p.b3_eff * u * abs(u))) / p.b1,
+                (tau[1] - (p.a2 * r + p.a3_eff * r * abs(r))) / p.a1)
+    X, Y, th, u, r = (float(v) for v in x)
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = f_(th, u, r)
+        k2 = f_(th + 0.5 * h * k1[2], u + 0.5 * h * k1[3], r + 0.5 * h * k1[4])
+        k3 = f_(th + 0.5 * h * k2[2], u + 0.5 * h * k2[3], r + 0.5 * h * k2[4])
+        k4 = f_(th + h * k3[2], u + h * k3[3], r + h * k3[4])
+        X += h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        Y += h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        th += h / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        u += h / 6.0 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        r += h / 6.0 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+    return np.array([X, Y, th, u, r])
+
+
+@pytest.mark.parametrize("drag", ["literal", "fossen"])
+def test_rk4_step_is_bit_identical_to_the_stagewise_reference(drag):
+    p = ModelParams(drag=drag)
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        x = rng.normal(size=5) * [2.0, 2.0, 4.0, 0.3, 0.5]
+        tau = (rng.uniform(-3, 3), rng.uniform(-0.086, 0.086))
+        dt = float(rng.choice([0.005, 0.05, 0.2]))
+        n = int(rng.integers(1, 12))
+        np.testing.assert_array_equal(rk4_step(x, tau, dt, p, n),
+                                      _rk4_step_reference(x, tau, dt, p, n))

@@ -75,17 +75,6 @@ def f(x: ArrayLike, tau: ArrayLike, p: ModelParams) -> NDArray:
     )
 
 
-def _f_tuple(th: float, u: float, r: float, fu: float, fr: float, p: ModelParams,
-             b3: float, a3: float) -> tuple[float, float, float, float, float]:
-    return (
-        u * math.cos(th),
-        u * math.sin(th),
-        r,
-        (fu - (p.b2 * u + b3 * u * abs(u))) / p.b1,
-        (fr - (p.a2 * r + a3 * r * abs(r))) / p.a1,
-    )
-
-
 def rk4_step(x: ArrayLike, tau: ArrayLike, dt: float, p: ModelParams,
              substeps: int = 10) -> NDArray:
     """Advance the state by ``dt`` [s] with ``tau`` held constant (classic RK4, substeps).
@@ -95,20 +84,32 @@ def rk4_step(x: ArrayLike, tau: ArrayLike, dt: float, p: ModelParams,
     """
     X, Y, th, u, r = (float(v) for v in x)
     fu, fr = float(tau[0]), float(tau[1])
-    b3, a3 = p.b3_eff, p.a3_eff
+    b1, b2, b3 = p.b1, p.b2, p.b3_eff
+    a1, a2, a3 = p.a1, p.a2, p.a3_eff
+    cos, sin = math.cos, math.sin
     h = dt / substeps
+    # the four stages of f written out (no function call per stage: 40 a step)
     for _ in range(substeps):
-        k1 = _f_tuple(th, u, r, fu, fr, p, b3, a3)
-        k2 = _f_tuple(th + 0.5 * h * k1[2], u + 0.5 * h * k1[3], r + 0.5 * h * k1[4],
-                      fu, fr, p, b3, a3)
-        k3 = _f_tuple(th + 0.5 * h * k2[2], u + 0.5 * h * k2[3], r + 0.5 * h * k2[4],
-                      fu, fr, p, b3, a3)
-        k4 = _f_tuple(th + h * k3[2], u + h * k3[3], r + h * k3[4], fu, fr, p, b3, a3)
-        X += h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        Y += h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        th += h / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        u += h / 6.0 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        r += h / 6.0 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+        k1x, k1y = u * cos(th), u * sin(th)
+        k1u = (fu - (b2 * u + b3 * u * abs(u))) / b1
+        k1r = (fr - (a2 * r + a3 * r * abs(r))) / a1
+        t2, u2, r2 = th + 0.5 * h * r, u + 0.5 * h * k1u, r + 0.5 * h * k1r
+        k2x, k2y = u2 * cos(t2), u2 * sin(t2)
+        k2u = (fu - (b2 * u2 + b3 * u2 * abs(u2))) / b1
+        k2r = (fr - (a2 * r2 + a3 * r2 * abs(r2))) / a1
+        t3, u3, r3 = th + 0.5 * h * r2, u + 0.5 * h * k2u, r + 0.5 * h * k2r
+        k3x, k3y = u3 * cos(t3), u3 * sin(t3)
+        k3u = (fu - (b2 * u3 + b3 * u3 * abs(u3))) / b1
+        k3r = (fr - (a2 * r3 + a3 * r3 * abs(r3))) / a1
+        t4, u4, r4 = th + h * r3, u + h * k3u, r + h * k3r
+        k4x, k4y = u4 * cos(t4), u4 * sin(t4)
+        k4u = (fu - (b2 * u4 + b3 * u4 * abs(u4))) / b1
+        k4r = (fr - (a2 * r4 + a3 * r4 * abs(r4))) / a1
+        X += h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
+        Y += h / 6.0 * (k1y + 2 * k2y + 2 * k3y + k4y)
+        th += h / 6.0 * (r + 2 * r2 + 2 * r3 + r4)
+        u += h / 6.0 * (k1u + 2 * k2u + 2 * k3u + k4u)
+        r += h / 6.0 * (k1r + 2 * k2r + 2 * k3r + k4r)
     return np.array([X, Y, th, u, r])
 
 
