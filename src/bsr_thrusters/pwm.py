@@ -3,8 +3,9 @@
 Each thruster has a calibration table: thrust [N] at a common grid of pulse widths [us],
 non-decreasing in the pulse width, zero inside the ESC deadband
 ``[neutral - deadband, neutral + deadband]``. Between grid points the curve is piecewise
-linear (monotone, and exactly invertible on each side of the deadband, so pulse ->
-thrust -> pulse round-trips to the microsecond).
+linear and monotone. Where the thrusts rise strictly and the deadband edges are grid points
+(as in the default table; the validation requires neither), it is invertible on each side
+of the deadband, so pulse -> thrust -> pulse round-trips to the microsecond.
 
 ``thrust -> pulse``: ``|T| < zero_thrust_n`` gives the neutral pulse exactly. A positive
 thrust maps onto the forward branch (pulse >= neutral + deadband, the deadband jumped
