@@ -284,3 +284,32 @@ def test_restamp_cdr_is_the_message_with_the_new_stamp():
             restamp_cdr(template, bad)
     with pytest.raises(ValueError, match="little-endian"):
         restamp_cdr(b"\x00\x00\x00\x00" + template[4:], 0)
+
+
+def test_every_writer_refuses_a_stamp_its_message_cannot_carry():
+    """builtin_interfaces/Time seconds are an int32: a stamp past 2^31 s (formerly a
+    struct.error out of the writers) or before 0 is a ValueError, the same check the nodes
+    apply to the stamps they answer (check_stamp_ns)."""
+    from bsr_ros.cdr import (
+        STAMP_LIMIT_NS,
+        check_stamp_ns,
+        diagnostic_array_cdr,
+        joint_state_cdr,
+        pose_with_covariance_stamped_cdr,
+        wrench_stamped_cdr,
+    )
+
+    assert check_stamp_ns(0) == 0 and check_stamp_ns(STAMP_LIMIT_NS - 1) == STAMP_LIMIT_NS - 1
+    writers = [lambda s: odometry_cdr(s, np.zeros(5)),
+               lambda s: wrench_stamped_cdr(s, 0.0, 0.0),
+               lambda s: joint_state_cdr(s, ["a"], [0.0]),
+               lambda s: pose_with_covariance_stamped_cdr(s, 0.0, 0.0, 0.0, 0.0),
+               lambda s: diagnostic_array_cdr(s, [])]
+    for bad in (-1, STAMP_LIMIT_NS):
+        with pytest.raises(ValueError, match=r"outside \[0, 2\^31\) s"):
+            check_stamp_ns(bad)
+        for write in writers:
+            with pytest.raises(ValueError, match="stamp"):
+                write(bad)
+    for write in writers:
+        write(STAMP_LIMIT_NS - 1)

@@ -50,7 +50,13 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 
 from bsr_model.config import ConfigError, Param, validate
 from bsr_model.params import MODEL_PARAMS, ModelParams
-from bsr_ros.cdr import ImageView, image_from_cdr, odometry_cdr, pose_with_covariance_stamped_cdr
+from bsr_ros.cdr import (
+    ImageView,
+    check_stamp_ns,
+    image_from_cdr,
+    odometry_cdr,
+    pose_with_covariance_stamped_cdr,
+)
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -79,8 +85,6 @@ __all__ = ["LOCALIZATION_NODE_PARAMS", "NODE_NAME", "LocalizationNode",
 
 NODE_NAME = "localization"
 _IMU_BUFFER = 2000
-#: Stamps the odometry can carry: builtin_interfaces/Time seconds are int32 [ns].
-_STAMP_LIMIT_NS = 2**31 * 1_000_000_000
 #: In sim-time (lockstep) mode an image waits at least this long for its IMU reading [s]
 #: (as long as the simulator's default lockstep wait: graph stalls of over 1 s were seen here).
 _LOCKSTEP_IMU_WAIT_S = 5.0
@@ -388,8 +392,7 @@ class LocalizationNode(Node):
     def _on_image_raw(self, raw: bytes) -> None:
         try:
             view = image_from_cdr(raw)
-            if not 0 <= view.stamp_ns < _STAMP_LIMIT_NS:  # the odometry could not carry it
-                raise ValueError(f"stamp {view.stamp_ns} ns is outside [0, 2^31) s")
+            check_stamp_ns(view.stamp_ns)  # the odometry will carry it
         except ValueError as exc:
             self.counts["bad_images"] += 1
             self._last_problem = f"image rejected: {exc}"

@@ -74,7 +74,13 @@ from bsr_mpc.backstepping import BACKSTEPPING_PARAMS, BacksteppingSettings
 from bsr_mpc.mpc import MPC_PARAMS, MpcSettings
 from bsr_mpc.trajectories import Trajectory
 from bsr_mpc.trajectory_node import reference_from_cdr
-from bsr_ros.cdr import OdometryView, diagnostic_array_cdr, odometry_from_cdr, wrench_stamped_cdr
+from bsr_ros.cdr import (
+    OdometryView,
+    check_stamp_ns,
+    diagnostic_array_cdr,
+    odometry_from_cdr,
+    wrench_stamped_cdr,
+)
 from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
@@ -91,8 +97,6 @@ __all__ = ["CONTROLLER_NODE_PARAMS", "NODE_NAME", "ControllerNode", "ControllerN
 
 NODE_NAME = "controller"
 _NS = 1_000_000_000
-#: Stamps a wrench can carry: builtin_interfaces/Time seconds are int32 [ns].
-_STAMP_LIMIT_NS = 2**31 * _NS
 CONTROLLER_TYPES = ("improved", "traditional", "backstepping", "open_loop")
 
 #: Parameters of the controller node (besides mpc.*, backstepping.*, model.* and limits.*).
@@ -214,8 +218,7 @@ class ControllerNode(Node):
     def _on_odom(self, raw: bytes) -> None:
         try:
             odom = odometry_from_cdr(raw)
-            if not 0 <= odom.stamp_ns < _STAMP_LIMIT_NS:  # a wrench could not carry it
-                raise ValueError(f"stamp {odom.stamp_ns} ns is outside [0, 2^31) s")
+            check_stamp_ns(odom.stamp_ns)  # the wrench will carry it
         except ValueError as exc:  # not even a stamp to answer with
             self.counts["invalid_odometry"] += 1
             self.get_logger().warning(f"unreadable odometry dropped: {exc}",

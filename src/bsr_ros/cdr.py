@@ -28,7 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from .convert import DIAG_LEVELS, _cov6, _finite_state, _fmt, quaternion_to_yaw, yaw_to_quaternion
 
-__all__ = ["CdrReader", "ImageView", "OdometryView", "diagnostic_array_cdr", "image_from_cdr",
+__all__ = ["STAMP_LIMIT_NS", "CdrReader", "ImageView", "OdometryView", "check_stamp_ns",
+           "diagnostic_array_cdr", "image_from_cdr",
            "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr", "odometry_from_cdr",
            "pose_with_covariance_stamped_cdr", "restamp_cdr", "wrench_from_cdr",
            "wrench_stamped_cdr"]
@@ -123,12 +124,31 @@ def _string(s: str, offset: int) -> bytes:
     return out + b"\x00" * ((-(offset + len(out))) % 4)
 
 
+#: Stamps a message can carry [ns]: ``builtin_interfaces/Time`` seconds are an int32 (>= 0
+#: here: the loop's stamps are sim time from 0 or wall time).
+STAMP_LIMIT_NS = 2**31 * _NS
+
+
+def check_stamp_ns(stamp_ns: int) -> int:
+    """``stamp_ns`` as an int if a written message can carry it, else ValueError.
+
+    The readers return whatever stamp a frame holds (negative seconds included); a node that
+    answers a message with its stamp checks it with this first, as the writers do.
+    """
+    stamp_ns = int(stamp_ns)
+    if not 0 <= stamp_ns < STAMP_LIMIT_NS:
+        raise ValueError(f"stamp {stamp_ns} ns is outside [0, 2^31) s")
+    return stamp_ns
+
+
+def _stamp(stamp_ns: int) -> bytes:
+    """A ``builtin_interfaces/Time`` (checked, little endian)."""
+    return _STAMP.pack(*divmod(check_stamp_ns(stamp_ns), _NS))
+
+
 def _header(stamp_ns: int, frame_id: str) -> bytes:
     """A ``std_msgs/Header`` at the start of the body (stamp, frame id, padded to 4)."""
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f"stamp must be >= 0 ns, got {stamp_ns}")
-    return _STAMP.pack(stamp_ns // _NS, stamp_ns % _NS) + _string(frame_id, 8)
+    return _stamp(stamp_ns) + _string(frame_id, 8)
 
 
 def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | None = None,
@@ -141,7 +161,7 @@ def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | N
     Parameters
     ----------
     stamp_ns : int
-        ``header.stamp`` [ns], >= 0.
+        ``header.stamp`` [ns], in ``[0, 2^31)`` s.
     state : array_like, shape (5,)
         ``[x, y, theta, u, r]``: pose in ``frame_id`` [m, m, rad], twist in
         ``child_frame_id`` (u [m/s] along x, r [rad/s] about z).
@@ -153,7 +173,7 @@ def odometry_cdr(stamp_ns: int, state: ArrayLike, pose_covariance: ArrayLike | N
     Raises
     ------
     ValueError
-        Non-finite state or covariance, wrong shapes, a negative stamp.
+        Non-finite state or covariance, wrong shapes, a stamp outside [0, 2^31) s.
     """
     x, y, th, u, r = _finite_state(state)
     pc = _cov6(pose_covariance, (0, 1, 5), "pose")
@@ -217,8 +237,8 @@ def wrench_stamped_cdr(stamp_ns: int, fu: float, fr: float,
     Raises
     ------
     ValueError
-        A negative stamp (the values are written as given, NaN included: the driver is the
-        one that refuses a non-finite wrench).
+        A stamp outside [0, 2^31) s (the values are written as given, NaN included: the
+        driver is the one that refuses a non-finite wrench).
     """
     head = _header(stamp_ns, frame_id)
     head += b"\x00" * ((-len(head)) % 8)
@@ -248,14 +268,13 @@ def joint_state_cdr(stamp_ns: int, names: tuple[str, ...] | list[str], effort: A
     Raises
     ------
     ValueError
-        A negative stamp, or as many efforts as names not given.
+        A stamp outside [0, 2^31) s, or as many efforts as names not given.
     """
     eff = np.asarray(effort, dtype=float).reshape(-1).tolist()
     if len(eff) != len(names):
         raise ValueError(f"{len(names)} names but {len(eff)} efforts")
-    stamp = _header(stamp_ns, "")[:8]  # checks the stamp
-    return _LE_HEADER + stamp + _joint_state_middle(frame_id, tuple(names)) + struct.pack(
-        f"<{len(eff)}d", *eff)
+    return (_LE_HEADER + _stamp(stamp_ns) + _joint_state_middle(frame_id, tuple(names))
+            + struct.pack(f"<{len(eff)}d", *eff))
 
 
 @functools.lru_cache(maxsize=32)
@@ -302,7 +321,7 @@ def pose_with_covariance_stamped_cdr(stamp_ns: int, x: float, y: float, z: float
     Parameters
     ----------
     stamp_ns : int
-        ``header.stamp`` [ns], >= 0.
+        ``header.stamp`` [ns], in ``[0, 2^31)`` s.
     x, y, z : float
         Position in ``frame_id`` [m].
     yaw : float
@@ -314,7 +333,7 @@ def pose_with_covariance_stamped_cdr(stamp_ns: int, x: float, y: float, z: float
     Raises
     ------
     ValueError
-        Non-finite pose or covariance, wrong shapes, a negative stamp.
+        Non-finite pose or covariance, wrong shapes, a stamp outside [0, 2^31) s.
     """
     pose = [float(x), float(y), float(z), float(yaw)]
     if not all(math.isfinite(v) for v in pose):
@@ -345,7 +364,7 @@ def diagnostic_array_cdr(stamp_ns: int,
     Parameters
     ----------
     stamp_ns : int
-        ``header.stamp`` [ns], >= 0 (frame id empty).
+        ``header.stamp`` [ns], in ``[0, 2^31)`` s (frame id empty).
     statuses : list of (name, level, message, hardware_id, values)
         One ``DiagnosticStatus`` each; ``level`` one of ``"OK"``, ``"WARN"``, ``"ERROR"``,
         ``"STALE"`` or 0..3; ``values`` a mapping of key to value.
@@ -353,7 +372,7 @@ def diagnostic_array_cdr(stamp_ns: int,
     Raises
     ------
     ValueError
-        An unknown level, a negative stamp.
+        An unknown level, a stamp outside [0, 2^31) s.
     """
     out = bytearray(_header(stamp_ns, ""))
     out += struct.pack("<I", len(statuses))
@@ -434,8 +453,4 @@ def restamp_cdr(template: bytes, stamp_ns: int) -> bytes:
     """
     if len(template) < 12 or template[:2] != _LE_HEADER[:2]:
         raise ValueError("template must be a little-endian plain CDR message with a stamp")
-    stamp_ns = int(stamp_ns)
-    sec, nsec = divmod(stamp_ns, _NS)
-    if not 0 <= sec < 2**31:
-        raise ValueError(f"stamp must be in [0, 2^31) s, got {stamp_ns} ns")
-    return template[:4] + _STAMP.pack(sec, nsec) + template[12:]
+    return template[:4] + _stamp(stamp_ns) + template[12:]

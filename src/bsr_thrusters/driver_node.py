@@ -67,7 +67,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import MultiArrayDimension, UInt16MultiArray
 
 from bsr_model.config import ConfigError, Param, validate
-from bsr_ros.cdr import joint_state_cdr, wrench_from_cdr
+from bsr_ros.cdr import check_stamp_ns, joint_state_cdr, wrench_from_cdr
 from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, to_stamp
 from bsr_ros.node_main import run
 from bsr_ros.params import declare_and_validate
@@ -88,8 +88,6 @@ NODE_NAME = "thruster_driver"
 
 #: While neutral after a fault, the neutral command is published again this often [s].
 _NEUTRAL_REPEAT_S = 0.2
-#: Stamps a command can carry: builtin_interfaces/Time seconds are int32 [ns].
-_STAMP_LIMIT_NS = 2**31 * 1_000_000_000
 
 #: Declared driver parameters.
 DRIVER_PARAMS: tuple[Param, ...] = (
@@ -330,8 +328,7 @@ class DriverNode(Node):
     def _on_wrench(self, raw: bytes) -> None:
         try:
             stamp_ns, comps = wrench_from_cdr(raw)
-            if not 0 <= stamp_ns < _STAMP_LIMIT_NS:  # the command could not carry it
-                raise ValueError(f"stamp {stamp_ns} ns is outside [0, 2^31) s")
+            check_stamp_ns(stamp_ns)  # the command will carry it
         except ValueError as exc:  # unreadable: as a corrupt command, but with no stamp
             self.rejected += 1
             self._cmd_at = None
