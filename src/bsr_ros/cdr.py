@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .convert import DIAG_LEVELS, _cov6, _finite_state, _fmt, quaternion_to_yaw, yaw_to_quaternion
+from .convert import _cov6, _diag_level, _finite_state, _fmt, quaternion_to_yaw, yaw_to_quaternion
 
 __all__ = ["STAMP_LIMIT_NS", "CdrReader", "ImageView", "OdometryView", "check_stamp_ns",
            "diagnostic_array_cdr", "image_from_cdr",
@@ -377,11 +377,7 @@ def diagnostic_array_cdr(stamp_ns: int,
     out = bytearray(_header(stamp_ns, ""))
     out += struct.pack("<I", len(statuses))
     for name, level, message, hardware_id, values in statuses:
-        lv = DIAG_LEVELS.get(level) if isinstance(level, str) else level
-        if lv not in DIAG_LEVELS.values():
-            raise ValueError(f"diagnostic level must be one of {list(DIAG_LEVELS)} or 0..3, "
-                             f"got {level!r}")
-        out.append(lv)
+        out.append(_diag_level(level))
         for text in (name, message, hardware_id):
             out += _string_at(text, len(out))
         out += b"\x00" * ((-len(out)) % 4) + struct.pack("<I", len(values))

@@ -261,6 +261,15 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _diag_level(level: int | str) -> int:
+    """The ``DiagnosticStatus`` level byte of ``"OK"`` ... ``"STALE"`` or 0..3, or ValueError."""
+    lv = DIAG_LEVELS.get(level) if isinstance(level, str) else level
+    if lv not in DIAG_LEVELS.values():
+        raise ValueError(f"diagnostic level must be one of {list(DIAG_LEVELS)} or 0..3, "
+                         f"got {level!r}")
+    return lv
+
+
 def make_diagnostic_status(name: str, level: int | str, message: str,
                            values: Mapping[str, Any] | None = None,
                            hardware_id: str = "") -> Any:
@@ -279,12 +288,8 @@ def make_diagnostic_status(name: str, level: int | str, message: str,
     """
     from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
-    lv = DIAG_LEVELS.get(level) if isinstance(level, str) else level
-    if lv not in DIAG_LEVELS.values():
-        raise ValueError(f"diagnostic level must be one of {list(DIAG_LEVELS)} or 0..3, "
-                         f"got {level!r}")
     st = DiagnosticStatus(name=name, message=message, hardware_id=hardware_id)
-    st.level = bytes([lv])
+    st.level = bytes([_diag_level(level)])
     st.values = [KeyValue(key=str(k), value=_fmt(v)) for k, v in (values or {}).items()]
     return st
 
