@@ -556,10 +556,9 @@ class CameraModel:
         h, w = self.height, self.width
         u = np.arange(w, dtype=float)
         table = np.empty((h, w, 2))
+        rays = np.empty((h, w, 3))  # viewing rays in pool axes, as pixel_to_pool forms them
         for v in range(h):
             table[v] = self._undistort_exact(np.column_stack([u, np.full(w, float(v))]))
-        rays = np.empty((h, w, 3))
-        for v in range(h):  # viewing rays in pool axes, as pixel_to_pool forms them
             rays[v] = np.column_stack([table[v], np.ones(w)]) @ self.R_wc.T
         table.setflags(write=False)
         rays.setflags(write=False)
@@ -613,8 +612,8 @@ class CameraModel:
         at = self._table_index(pixels)
         if at is not None:
             rays = self._ray_table[at]  # type: ignore[index]
-        else:
-            xy = self.undistort_normalized(pixels)
+        else:  # (not undistort_normalized: the table does not apply, as just found)
+            xy = self._undistort_exact(self._points(pixels, 2, "pixels"))
             rays = np.column_stack([xy, np.ones(xy.shape[0])]) @ self.R_wc.T
         s = (z - self.center[2]) / rays[:, 2]
         return self.center[:2] + s[:, None] * rays[:, :2]
