@@ -57,7 +57,6 @@ from bsr_ros.convert import (
     make_diagnostic_array,
     make_diagnostic_status,
     ns_to_stamp,
-    stamp_to_ns,
     yaw_to_quaternion,
 )
 from bsr_ros.node_main import EXIT_FAILURE, NodeExit, run
@@ -171,14 +170,15 @@ class CameraSeam:
         """The camera's publishers (empty before :meth:`setup`)."""
         return [self._pub_image, self._pub_info] if self._renderer is not None else []
 
-    def publish(self, stamp: Any, state: np.ndarray) -> None:
-        """Render ``state`` (its pose ``[x, y, theta]``) and publish image and info.
+    def publish(self, stamp: Any, stamp_ns: int, state: np.ndarray) -> None:
+        """Render ``state`` (its pose ``[x, y, theta]``) and publish image and info stamped
+        ``stamp`` (a ``builtin_interfaces/Time``; ``stamp_ns`` the same in ns).
 
         The same stamp again (the t_0 measurements republished while the graph starts)
         republishes the same frame: rendering draws pixel noise, and drawing it a
         wall-time-dependent number of times would make lockstep runs differ.
         """
-        key = stamp_to_ns(stamp)
+        key = stamp_ns
         if self._last is not None and self._last[0] == key:
             self._pub_image.publish(self._last[1])
             self._pub_info.publish(restamp_cdr(self._info_cdr, key))
@@ -290,14 +290,15 @@ class SimNode(Node):
             f"{self.settings.seed}")
 
     # ------------------------------------------------------------------ stamps
-    def _stamp(self) -> Any:
+    def _stamp_ns(self) -> int:
         if self._lockstep:
-            return ns_to_stamp(self.sim.k * self._period_ns)
-        return self.get_clock().now().to_msg()
+            return self.sim.k * self._period_ns
+        return self.get_clock().now().nanoseconds
 
     # ------------------------------------------------------------------ publishing
     def _publish_measurements(self) -> None:
-        stamp = self._stamp()
+        stamp_ns = self._stamp_ns()
+        stamp = ns_to_stamp(stamp_ns)
         yaw, rate = self.sim.imu()
         imu = self._imu
         imu.header.stamp = stamp
@@ -307,15 +308,15 @@ class SimNode(Node):
         self._pub_imu.publish(imu)
         # the image next (the loop waits for it), the ground truth (observers only) last
         if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
-            self._camera.publish(stamp, self.sim.state)
+            self._camera.publish(stamp, stamp_ns, self.sim.state)
         if not self._started:
             self._observers_at_t0 = self._pub_gt.get_subscription_count()
-        self._pub_gt.publish(odometry_cdr(stamp_to_ns(stamp), self.sim.state))  # serialized
+        self._pub_gt.publish(odometry_cdr(stamp_ns, self.sim.state))  # serialized
         if self._pub_clock is not None:
             # /clock last: each of its subscribers (every node) wakes up for it, which would
             # otherwise hold up the image; the nodes act on the measurements' stamps, and
             # their watchdogs run on the steady clock (DESIGN.md, Time)
-            self._pub_clock.publish(restamp_cdr(self._clock_cdr, stamp_to_ns(stamp)))
+            self._pub_clock.publish(restamp_cdr(self._clock_cdr, stamp_ns))
         if self._camera_on and self._lockstep:
             # the next frame's pose-free part now, while the loop computes the command (in
             # real time once the command came: then it does not compete with the loop)
@@ -346,7 +347,7 @@ class SimNode(Node):
                                       hardware_id="bsr_sim")
 
     def _publish_diagnostics(self) -> None:
-        self._pub_diag.publish(make_diagnostic_array(self._stamp(), [self._status()]))
+        self._pub_diag.publish(make_diagnostic_array(self._stamp_ns(), [self._status()]))
 
     def _flush(self) -> None:
         for pub in [self._pub_diag, self._pub_gt, self._pub_imu, *self._camera.publishers()]:
