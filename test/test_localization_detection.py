@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from fractions import Fraction
 
 import cv2
 import numpy as np
@@ -17,6 +18,7 @@ from bsr_localization.detection import (
     detect,
     detect_all,
     fix_from_image,
+    polygon_centroid,
 )
 from bsr_model.config import ConfigError
 from bsr_sim.camera_render import RenderSettings, TopDownRenderer
@@ -71,6 +73,54 @@ def _marker_image(center: tuple[float, float], radius: float, hole: tuple[float,
     if hole is not None:
         cv2.circle(img, pt(hole), round(hole_radius * s), 30, -1, cv2.LINE_AA, 4)
     return img
+
+
+def _centroid_exact(pts: np.ndarray) -> tuple[Fraction, Fraction, Fraction]:
+    """Shoelace centroid in exact rational arithmetic (the reference for the float code)."""
+    v = [(Fraction(float(x)), Fraction(float(y))) for x, y in pts]
+    a2 = sx = sy = Fraction(0)
+    for (x0, y0), (x1, y1) in zip(v, v[1:] + v[:1], strict=True):
+        c = x0 * y1 - x1 * y0
+        a2 += c
+        sx += (x0 + x1) * c
+        sy += (y0 + y1) * c
+    return sx / (3 * a2), sy / (3 * a2), abs(a2) / 2
+
+
+def test_polygon_centroid_against_exact_arithmetic_and_closed_forms() -> None:
+    # closed forms: a rectangle and a triangle, either orientation, any start vertex
+    rect = np.array([[1.0, 2.0], [5.0, 2.0], [5.0, 3.5], [1.0, 3.5]])
+    for pts in (rect, rect[::-1], np.roll(rect, 2, axis=0)):
+        assert polygon_centroid(pts) == pytest.approx((3.0, 2.75, 6.0), rel=1e-15)
+    tri = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 6.0]])
+    assert polygon_centroid(tri) == pytest.approx((1.0, 2.0, 9.0), rel=1e-15)
+    # star-shaped random polygons of a marker's size, in pixels and in metres
+    rng = np.random.default_rng(7)
+    for scale, centre in ((15.0, (300.0, 200.0)), (0.08, (1.9, 1.6))):
+        for _ in range(20):
+            n = int(rng.integers(3, 140))
+            th = np.sort(rng.uniform(0.0, 2 * np.pi, n))
+            rad = scale * rng.uniform(0.5, 1.0, n)
+            pts = np.c_[centre[0] + rad * np.cos(th), centre[1] + rad * np.sin(th)]
+            ex, ey, ea = _centroid_exact(pts)
+            cx, cy, a = polygon_centroid(pts)
+            assert abs(cx - float(ex)) <= 1e-12 * scale and abs(cy - float(ey)) <= 1e-12 * scale
+            assert a == pytest.approx(float(ea), rel=1e-12)
+    # degenerate: fewer than three vertices, or collinear ones: the vertex mean, area 0
+    assert polygon_centroid(np.array([[1.0, 1.0], [3.0, 5.0]])) == (2.0, 3.0, 0.0)
+    assert polygon_centroid(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])) == (1.0, 1.0, 0.0)
+
+
+def test_detection_centres_are_the_contour_area_centroids() -> None:
+    # the pixel-space centres (cv2.moments) agree with the float shoelace of the same contour
+    img = np.zeros(SIZE, np.uint8)
+    cv2.ellipse(img, (300, 200), (40, 25), 30.0, 0, 360, 255, -1)
+    cv2.circle(img, (315, 205), 8, 0, -1)
+    det = detect_all(img, DetectionSettings(min_circularity=0.5))[0]
+    cx, cy, _ = polygon_centroid(det.contour_px)
+    assert det.center_px == pytest.approx((cx, cy), abs=1e-9)
+    hx, hy, _ = polygon_centroid(det.hole_contour_px)
+    assert det.hole_px == pytest.approx((hx, hy), abs=1e-9)
 
 
 def test_opencv_drawn_marker_decoded_by_hand() -> None:

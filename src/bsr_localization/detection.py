@@ -241,22 +241,38 @@ class CameraFix:
 def polygon_centroid(pts: NDArray) -> tuple[float, float, float]:
     """Area centroid and (unsigned) area of a closed polygon given by its vertices (N, 2).
 
-    Returns ``(cx, cy, area)``; for fewer than 3 vertices or zero area the vertex mean and 0.
+    Returns ``(cx, cy, area)`` in the vertices' units; for fewer than 3 vertices or zero area
+    the vertex mean and 0.
     """
-    pts = np.asarray(pts, dtype=float)
-    if pts.shape[0] < 3:
-        m = pts.mean(axis=0)
+    p = np.asarray(pts, dtype=float)
+    if p.shape[0] < 3:
+        m = p.mean(axis=0)
         return float(m[0]), float(m[1]), 0.0
-    ref = pts.mean(axis=0)
-    x, y = pts[:, 0] - ref[0], pts[:, 1] - ref[1]
-    xn, yn = np.concatenate((x[1:], x[:1])), np.concatenate((y[1:], y[:1]))  # next vertex
-    cross = x * yn - xn * y
-    a = 0.5 * cross.sum()
-    if abs(a) < 1e-300:
-        return float(ref[0]), float(ref[1]), 0.0
-    cx = ((x + xn) * cross).sum() / (6.0 * a)
-    cy = ((y + yn) * cross).sum() / (6.0 * a)
-    return float(cx + ref[0]), float(cy + ref[1]), float(abs(a))
+    # shoelace relative to the first vertex: its two cross products vanish, so only the
+    # pairs (1, 2) .. (N-2, N-1) remain (a few numpy calls on ~100 vertices: ~half the time
+    # of the cyclic form relative to the mean)
+    d = p[1:] - p[0]
+    x, y = d[:, 0], d[:, 1]
+    xa, xb, ya, yb = x[:-1], x[1:], y[:-1], y[1:]
+    cross = xa * yb - xb * ya
+    a2 = float(cross.sum())  # twice the signed area
+    if abs(a2) < 2e-300:
+        m = p.mean(axis=0)
+        return float(m[0]), float(m[1]), 0.0
+    cx = float((xa + xb) @ cross) / (3.0 * a2)
+    cy = float((ya + yb) @ cross) / (3.0 * a2)
+    return cx + float(p[0, 0]), cy + float(p[0, 1]), 0.5 * abs(a2)
+
+
+def _contour_centroid(contour: NDArray) -> tuple[float, float]:
+    """Area centroid [px] of an OpenCV integer contour (N, 1, 2), by ``cv2.moments`` (the
+    same Green's-theorem polygon moments as :func:`polygon_centroid`, exact for integer
+    vertices up to the final division); the vertex mean for a zero-area contour."""
+    mo = cv2.moments(contour)
+    if abs(mo["m00"]) < 1e-300:
+        m = contour.reshape(-1, 2).mean(axis=0)
+        return float(m[0]), float(m[1])
+    return mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]
 
 
 def as_mono8(image: NDArray) -> NDArray:
@@ -344,9 +360,9 @@ def detect_all(image: NDArray, settings: DetectionSettings | None = None,
             if ha > hole_area:
                 hole, hole_area = contours[j], ha
             j = hier[j][0]
-        ux, uy, _ = polygon_centroid(pts)
+        ux, uy = _contour_centroid(c)
         hole_pts = hole.reshape(-1, 2).astype(float) if hole is not None else None
-        hole_c = polygon_centroid(hole_pts)[:2] if hole_pts is not None else None
+        hole_c = _contour_centroid(hole) if hole is not None else None
         det = Detection((ux, uy), float(area), float(circ), pts.astype(float), hole_c,
                         hole_pts, 0)
         found.append(((1 if hole is not None else 0, circ), det))
