@@ -347,3 +347,45 @@ def test_cpu_latency_request_is_held_and_dropped(tmp_path) -> None:
         assert req.active
         assert current() == 0
     assert current() == before
+
+
+def test_spin_once_counts_what_it_served_so_queues_can_be_drained(ros_domain) -> None:  # noqa: ANN001
+    # no thread: the test spins the lean node itself, as the launcher's batched monitor does
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node("lean_counted", context=context)
+        peer = rclpy.create_node("lean_counted_peer", context=context)
+        got: list[tuple[str, int]] = []
+        node.create_subscription(Int32, "count_a", lambda m: got.append(("a", m.data)), QOS)
+        node.create_subscription(Int32, "count_b", lambda m: got.append(("b", m.data)), QOS)
+        spinner = LeanSpinner(node, sigint=False)
+        pub_a = peer.create_publisher(Int32, "count_a", QOS)
+        pub_b = peer.create_publisher(Int32, "count_b", QOS)
+        deadline = time.monotonic() + 10.0
+        while pub_a.get_subscription_count() < 1 or pub_b.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "the subscriptions were not matched in 10 s"
+            spinner.spin_once(0.02)
+        assert spinner.spin_once(0.0) == 0  # nothing queued: nothing served
+        for i in range(6):
+            pub_a.publish(Int32(data=i))
+        for i in range(3):
+            pub_b.publish(Int32(data=10 + i))
+        deadline = time.monotonic() + 10.0
+        first = 0
+        while first == 0:  # the first delivery (one message per subscription per wake-up)
+            assert time.monotonic() < deadline, "nothing arrived in 10 s"
+            first = spinner.spin_once(0.05)
+        assert first in (1, 2)
+        served = [first]
+        while len(got) < 9:
+            assert time.monotonic() < deadline, f"only {got} arrived in 10 s"
+            served.append(spinner.spin_once(0.05))
+        while n := spinner.spin_once(0.0):  # drained: the next wake-up serves nothing
+            served.append(n)
+        assert sum(served) == 9
+        assert [v for k, v in got if k == "a"] == list(range(6))
+        assert [v for k, v in got if k == "b"] == [10, 11, 12]
+        spinner.destroy()
+    finally:
+        context.try_shutdown()

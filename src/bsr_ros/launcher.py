@@ -71,6 +71,11 @@ def default_config(name: str = "sim.yaml") -> Path:
 
 #: Niceness of the launcher's monitor thread in lockstep (it only observes the loop).
 MONITOR_NICE = 10
+#: Lockstep: the monitor takes its messages in batches, every this many seconds [s]: woken
+#: for each (ground truth, camera fix, diagnostics: three a step) it took a core from the
+#: loop's nodes three times a step (lockstep 7.6-8.1x woken against 8.7-8.8x batched, two
+#: interleaved pairs). Its deep queues hold a batch many times over.
+MONITOR_BATCH_S = 0.02
 
 #: Real-time latency statistics "steady" start this long after the reference starts [s].
 STEADY_AFTER_S = 2.0
@@ -106,7 +111,7 @@ class _Monitor:
     """
 
     def __init__(self, namespace: str = "/bsr", command_timing: bool = True,
-                 nice: int = 0, dds_rt_prio: int | None = None) -> None:
+                 nice: int = 0, dds_rt_prio: int | None = None, batch_s: float = 0.0) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -122,7 +127,11 @@ class _Monitor:
         self._raw_fix: dict[int, bytes] = {}     # latest per stamp
         self._raw_diag: list[bytes] = []
         self._decoded: dict[str, Any] = {}
+        # reception of each ground-truth stamp by this process's DDS reader [s, system clock]
+        # (the callback's time where the middleware gives none): with batched takes the
+        # callback runs up to ``batch_s`` later
         self.gt_wall: dict[int, float] = {}
+        self._batch_s = float(batch_s)
         self.cmd_rx_ns: dict[int, int] = {}  # DDS reception in this process [ns, wall]
         self.cmd_cb_ns: dict[int, int] = {}  # the callback on the monitor's thread [ns, wall]
         self.dds_rt_note = ""  # why dds_rt_prio was not applied, if it was not
@@ -197,8 +206,12 @@ class _Monitor:
             return
         self._up.set()
         try:
+            spinner, batch = self._spinner, self._batch_s
             while not self._stop and self._rclpy.ok(context=self.context):
-                self._spinner.spin_once(0.05)
+                if spinner.spin_once(0.05) and batch > 0.0:
+                    while spinner.spin_once(0.0):  # what else is queued, then sleep
+                        pass
+                    time.sleep(batch)
         except ExternalShutdownException:
             pass
 
@@ -210,8 +223,9 @@ class _Monitor:
             k = self._ns(deserialize_message(raw, self._types[kind]).header.stamp)
         return k
 
-    def _on_gt(self, raw: bytes) -> None:
-        now = time.monotonic()
+    def _on_gt(self, raw: bytes, info: Any) -> None:
+        rx = info.get("received_timestamp") if hasattr(info, "get") else None
+        now = int(rx) * 1e-9 if rx else time.time()
         k = self._key(raw, "gt")
         with self.lock:
             self._raw_gt[k] = raw
@@ -549,6 +563,7 @@ def launch_sim(args: argparse.Namespace) -> int:
     # arrival, which must not wait for a core: its DDS threads run one priority above the
     # loop, its own thread on the default scheduler
     mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE,
+                   batch_s=0.0 if args.realtime else MONITOR_BATCH_S,
                    dds_rt_prio=(max(int(v) for v in prios.values()) + 1) if prios else None)
     if mon.dds_rt_note:
         print(f"bsr-launch: monitor: {mon.dds_rt_note}", file=sys.stderr)

@@ -116,8 +116,16 @@ class LeanSpinner:
                                         if not isinstance(w, self._event_handler))
         return self._entities
 
-    def spin_once(self, timeout_sec: float | None = None) -> None:
+    def spin_once(self, timeout_sec: float | None = None) -> int:
         """Wait up to ``timeout_sec`` (forever if None) and run what became ready.
+
+        Returns
+        -------
+        int
+            How many entities were ready and served (timers, subscriptions, guard conditions,
+            clients, services, waitables; at most one message each): 0 when the wait timed
+            out with nothing ready, so a caller drains its queues with
+            ``while spinner.spin_once(0): pass``.
 
         Raises
         ------
@@ -155,10 +163,10 @@ class LeanSpinner:
         ws.wait(-1 if timeout_sec is None else max(int(timeout_sec * _NS_PER_S), 0))
         if not self.context.ok():
             raise ExternalShutdownException()
-        self._dispatch(ws, subs, timers, services, clients, guards, waitables)
+        return self._dispatch(ws, subs, timers, services, clients, guards, waitables)
 
     def _dispatch(self, ws: Any, subs: tuple, timers: tuple, services: tuple, clients: tuple,
-                  guards: tuple, waitables: tuple) -> None:
+                  guards: tuple, waitables: tuple) -> int:
         from rclpy.exceptions import InvalidHandle
         from rclpy.subscription import Subscription
 
@@ -168,6 +176,8 @@ class LeanSpinner:
         ready_g = [g for i, g in enumerate(guards) if ws.is_ready("guard_condition", i)]
         ready_c = [c for i, c in enumerate(clients) if ws.is_ready("client", i)]
         ready_v = [s for i, s in enumerate(services) if ws.is_ready("service", i)]
+        served = (len(ready_w) + len(ready_t) + len(ready_s) + len(ready_g) + len(ready_c)
+                  + len(ready_v))
         # from here on a callback may destroy entities of the node: InvalidHandle skips them
         for w in ready_w:
             try:
@@ -218,6 +228,7 @@ class LeanSpinner:
             if header is None:
                 continue
             s.send_response(_run(s.callback, request, s.srv_type.Response()), header)
+        return served
 
     def spin(self, period_s: float = 0.5) -> None:
         """Spin until the context shuts down (raises ``ExternalShutdownException`` then).
