@@ -160,6 +160,48 @@ def test_joint_state_cdr_against_rclpy():
         joint_state_cdr(0, ["a", "b", "c"], [1.0, 2.0])
 
 
+def test_joint_state_from_cdr_rereads_a_stream_and_notices_any_change():
+    """Frames of one stream (the bytes but for stamp and efforts unchanged) are read at the
+    offsets learnt from the first; a frame that differs anywhere else is parsed anew."""
+    from sensor_msgs.msg import JointState
+
+    from bsr_ros.cdr import joint_state_cdr, joint_state_from_cdr
+
+    names = ("thruster_1", "thruster_2", "thruster_3", "thruster_4")
+    for k in range(3):
+        effort = [0.1 * k, -0.5, 2.0**-k, math.nan]
+        stamp, got, eff = joint_state_from_cdr(joint_state_cdr(k * 50_000_000, names, effort))
+        assert (stamp, got) == (k * 50_000_000, list(names))
+        np.testing.assert_array_equal(eff, effort)
+    got.append("changed by the caller")
+    assert joint_state_from_cdr(joint_state_cdr(1, names, [0.0] * 4))[1] == list(names)
+    # other names of the same length, another frame id, positions, fewer joints, big endian
+    renamed = ("thruster_1", "thruster_2", "thruster_3", "thruster_X")
+    assert joint_state_from_cdr(joint_state_cdr(2, renamed, [1.0] * 4))[1] == list(renamed)
+    assert joint_state_from_cdr(joint_state_cdr(3, names, [1.0] * 4, frame_id="base_lynx")) \
+        == (3, list(names), [1.0] * 4)
+    ref = JointState()
+    ref.header.stamp.sec = 4
+    ref.name = list(names)
+    ref.position = [9.0] * 4
+    ref.effort = [1.0, 2.0, 3.0, 4.0]
+    for _ in range(2):
+        assert joint_state_from_cdr(serialize_message(ref)) == (4 * 10**9, list(names),
+                                                                [1.0, 2.0, 3.0, 4.0])
+    ref.position = [9.0, 9.0, 9.0, 8.0]
+    assert joint_state_from_cdr(serialize_message(ref))[2] == [1.0, 2.0, 3.0, 4.0]
+    assert joint_state_from_cdr(joint_state_cdr(5, names[:3], [1.0] * 3)) == (
+        5, list(names[:3]), [1.0] * 3)
+    body = struct.pack(">iI", 6, 7) + struct.pack(">I", 2) + b"b\x00\x00\x00"
+    body += struct.pack(">I", 1) + struct.pack(">I", 3) + b"t1\x00\x00"
+    body += struct.pack(">II", 0, 0) + struct.pack(">I", 1) + struct.pack(">d", -2.5)  # at 40
+    for _ in range(2):
+        assert joint_state_from_cdr(b"\x00\x00\x00\x00" + body) == (6 * 10**9 + 7, ["t1"],
+                                                                     [-2.5])
+    with pytest.raises(ValueError):  # a learnt layout does not let a truncated frame through
+        joint_state_from_cdr((b"\x00\x00\x00\x00" + body)[:-1])
+
+
 def test_pose_with_covariance_stamped_cdr_against_rclpy():
     from geometry_msgs.msg import PoseWithCovarianceStamped
 

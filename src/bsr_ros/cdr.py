@@ -291,21 +291,56 @@ def _joint_state_middle(frame_id: str, names: tuple[str, ...]) -> bytes:
     return out + b"\x00" * ((-(8 + len(out))) % 8)
 
 
+class _JointStateLayout(NamedTuple):
+    """What :func:`joint_state_from_cdr` learnt from a frame: its length, encapsulation
+    header, the bytes from the frame id to the efforts (``middle``, at byte 12), the names
+    and the efforts' format and offset."""
+
+    size: int
+    head: bytes
+    middle: bytes
+    names: tuple[str, ...]
+    stamp: struct.Struct
+    effort: struct.Struct
+    effort_at: int
+
+
+_js_layout: _JointStateLayout | None = None  # of the last frame read (a command stream's)
+
+
 def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
     """Stamp [ns], ``name`` and ``effort`` of a serialized ``sensor_msgs/JointState`` (plain
     CDR, either byte order; ``position`` and ``velocity`` are stepped over).
+
+    A frame whose length and bytes but for the stamp and the efforts are those of the last
+    frame read (one publisher's stream: the same frame id, names and empty or equal
+    positions and velocities) is read at its known offsets, without parsing it again.
 
     Raises
     ------
     ValueError
         Not plain CDR, truncated, or a name that is not UTF-8.
     """
+    global _js_layout
+    lay = _js_layout
+    if (lay is not None and type(raw) is bytes and len(raw) == lay.size
+            and raw.startswith(lay.head)
+            and raw.startswith(lay.middle, 12)):
+        sec, nsec = lay.stamp.unpack_from(raw, 4)
+        return sec * _NS + nsec, list(lay.names), list(lay.effort.unpack_from(raw, lay.effort_at))
     rd = CdrReader(raw, "serialized joint state")
     stamp = rd.header()
     names = [rd.string() for _ in range(rd.count(4))]
     for _ in range(2):  # position, velocity
         rd.doubles(rd.count(8))
-    effort = list(rd.doubles(rd.count(8)))
+    n = rd.count(8)
+    rd.o += (-(rd.o - 4)) % 8 if n else 0
+    effort_at = rd.o
+    effort = list(rd.doubles(n))
+    if type(raw) is bytes:
+            _js_layout = _JointStateLayout(len(raw), raw[:4], raw[12:effort_at], tuple(names),
+                                       struct.Struct(rd.e + "iI"),
+                                       struct.Struct(f"{rd.e}{n}d"), effort_at)
     return stamp, names, effort
 
 
