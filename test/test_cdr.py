@@ -160,6 +160,52 @@ def test_joint_state_cdr_against_rclpy():
         joint_state_cdr(0, ["a", "b", "c"], [1.0, 2.0])
 
 
+def _imu_reference(stamp: int, yaw: float, rate: float, frame: str, covs):
+    """The Imu the simulator built field by field before it wrote CDR itself."""
+    from sensor_msgs.msg import Imu
+
+    msg = Imu()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10**9)
+    msg.header.frame_id = frame
+    msg.orientation.z, msg.orientation.w = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+    msg.angular_velocity.z = rate
+    for name, cov in zip(("orientation_covariance", "angular_velocity_covariance",
+                          "linear_acceleration_covariance"), covs, strict=True):
+        if cov is not None:
+            setattr(msg, name, np.asarray(cov, dtype=float).ravel())
+    return msg
+
+
+@pytest.mark.parametrize("frame", ["base_link", "imu", "imu_frame_x"])
+def test_imu_cdr_writer_is_what_rclpy_serializes(frame):
+    from sensor_msgs.msg import Imu
+
+    from bsr_ros.cdr import ImuCdrWriter
+
+    not_measured = np.zeros(9)
+    not_measured[0] = -1.0
+    for covs in ((np.diag([1e-9, 1e-9, 2.5e-5]), np.diag([1e-9, 1e-9, 1e-4]).ravel(),
+                  not_measured), (None, None, None), tuple(RNG.normal(size=(3, 9)))):
+        write = ImuCdrWriter(frame, *covs)
+        for stamp, yaw, rate in ((0, 0.0, 0.0), (98_765_432_101, -3.1, 0.25),
+                                 (5 * 10**9, math.pi, -1e-300), (7, -0.0, -0.0),
+                                 (2**31 * 10**9 - 1, 1.5, 12.0)):
+            want = _imu_reference(stamp, yaw, rate, frame, covs)
+            raw = write(stamp, yaw, rate)
+            assert deserialize_message(raw, Imu) == want
+            ref = serialize_message(want)
+            assert len(raw) == len(ref)
+            # the same bytes (signs of zero included) but for the padding after the frame id
+            head = 4 + 8 + 4 + len(frame) + 1
+            pad = (-(head - 4)) % 8
+            assert raw[:head] == ref[:head] and raw[head + pad:] == ref[head + pad:]
+            assert raw[head:head + pad] == b"\x00" * pad
+    with pytest.raises(ValueError, match="9 entries"):
+        ImuCdrWriter("imu", np.eye(2))
+    with pytest.raises(ValueError, match="finite"):
+        ImuCdrWriter("imu", None, np.full(9, math.nan))
+
+
 def test_joint_state_from_cdr_rereads_a_stream_and_notices_any_change():
     """Frames of one stream (the bytes but for stamp and efforts unchanged) are read at the
     offsets learnt from the first; a frame that differs anywhere else is parsed anew."""
@@ -334,6 +380,7 @@ def test_every_writer_refuses_a_stamp_its_message_cannot_carry():
     apply to the stamps they answer (check_stamp_ns)."""
     from bsr_ros.cdr import (
         STAMP_LIMIT_NS,
+        ImuCdrWriter,
         check_stamp_ns,
         diagnostic_array_cdr,
         joint_state_cdr,
@@ -346,7 +393,8 @@ def test_every_writer_refuses_a_stamp_its_message_cannot_carry():
                lambda s: wrench_stamped_cdr(s, 0.0, 0.0),
                lambda s: joint_state_cdr(s, ["a"], [0.0]),
                lambda s: pose_with_covariance_stamped_cdr(s, 0.0, 0.0, 0.0, 0.0),
-               lambda s: diagnostic_array_cdr(s, [])]
+               lambda s: diagnostic_array_cdr(s, []),
+               lambda s: ImuCdrWriter()(s, 0.0, 0.0)]
     for bad in (-1, STAMP_LIMIT_NS):
         with pytest.raises(ValueError, match=r"outside \[0, 2\^31\) s"):
             check_stamp_ns(bad)

@@ -80,6 +80,21 @@ def assert_matches(gt: Odometry, x: np.ndarray) -> None:
     assert abs(wrap_angle(got[2] - x[2])) < 1e-12
 
 
+def assert_imu_is(got: Imu, stamp_ns: int, sim: Simulator) -> None:
+    """``got`` is the Imu message the simulator built field by field (before it wrote the
+    CDR itself) for ``sim``'s IMU reading: default noise settings, covariance floor 1e-9."""
+    want = Imu()
+    want.header.stamp = ns_to_stamp(stamp_ns)
+    want.header.frame_id = "base_link"
+    yaw, rate = sim.imu()
+    want.orientation.z, want.orientation.w = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+    want.angular_velocity.z = rate
+    want.orientation_covariance = [1e-9, 0.0, 0.0, 0.0, 1e-9, 0.0, 0.0, 0.0, 0.005**2]
+    want.angular_velocity_covariance = [1e-9, 0.0, 0.0, 0.0, 1e-9, 0.0, 0.0, 0.0, 0.01**2]
+    want.linear_acceleration_covariance[0] = -1.0
+    assert got == want
+
+
 BASE = {"camera": {"enabled": False}, "diagnostics_period_s": 0.2}
 
 
@@ -129,10 +144,13 @@ def test_lockstep_ground_truth_equals_offline_run(ros_domain, node_procs, tmp_pa
             "sim.disturbance.wave_force_rms_n": 0.1, "sim.disturbance.current_std_mps": 0.05}
     offline = Simulator(ModelParams(), SimSettings.from_flat(flat))
     got = by_stamp(gts)
+    imu_at = {stamp_to_ns(m.header.stamp): m for m in imus}
     assert_matches(got[0], offline.state)
+    assert_imu_is(imu_at[0], 0, offline)
     for k in range(n):
         offline.make_step(thrusts_for(k))
         assert_matches(got[(k + 1) * T_NS], offline.state)
+        assert_imu_is(imu_at[(k + 1) * T_NS], (k + 1) * T_NS, offline)
     # the disturbance really acted: a run without it ends elsewhere
     calm = Simulator(ModelParams(), SimSettings.from_flat({**flat,
                                                            "sim.disturbance.enabled": False}))

@@ -28,8 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from .convert import _cov6, _diag_level, _finite_state, _fmt, quaternion_to_yaw, yaw_to_quaternion
 
-__all__ = ["STAMP_LIMIT_NS", "CdrReader", "ImageView", "OdometryView", "check_stamp_ns",
-           "diagnostic_array_cdr", "image_from_cdr",
+__all__ = ["STAMP_LIMIT_NS", "CdrReader", "ImageView", "ImuCdrWriter", "OdometryView",
+           "check_stamp_ns", "diagnostic_array_cdr", "image_from_cdr",
            "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr", "odometry_from_cdr",
            "pose_with_covariance_stamped_cdr", "restamp_cdr", "wrench_from_cdr",
            "wrench_stamped_cdr"]
@@ -342,6 +342,79 @@ def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
                                        struct.Struct(rd.e + "iI"),
                                        struct.Struct(f"{rd.e}{n}d"), effort_at)
     return stamp, names, effort
+
+
+def _cov9(cov: ArrayLike | None, what: str) -> list[float]:
+    """A (3, 3) / (9,) row-major covariance as 9 floats (None: zeros)."""
+    if cov is None:
+        return [0.0] * 9
+    c = np.asarray(cov, dtype=float).reshape(-1)
+    if c.shape != (9,):
+        raise ValueError(f"{what} covariance must have 9 entries, got {np.shape(cov)}")
+    return c.tolist()
+
+
+class ImuCdrWriter:
+    """Serialized (little-endian plain CDR) ``sensor_msgs/Imu`` of a planar IMU, the fields
+    that do not change from one sample to the next (frame id, covariances) written once.
+
+    Each call gives the bytes of the message with ``header.stamp``, ``orientation`` = the
+    quaternion of a yaw (:func:`bsr_ros.convert.yaw_to_quaternion`), ``angular_velocity``
+    ``(0, 0, yaw rate)`` and ``linear_acceleration`` zero: what
+    ``rclpy.serialization.serialize_message`` of that message gives (padding bytes zero),
+    without building the message (setting an ``Imu``'s fields and rclpy's conversion of it
+    took ~0.1 ms of the simulator's step on this project's machine, the writer a few us).
+
+    Parameters
+    ----------
+    frame_id : str
+        ``header.frame_id``.
+    orientation_covariance, angular_velocity_covariance, linear_acceleration_covariance :
+        array_like, shape (3, 3) or (9,), optional
+        Row-major covariances (None: zeros; ``-1`` first marks a quantity not measured).
+
+    Raises
+    ------
+    ValueError
+        A covariance without 9 entries or not finite.
+    """
+
+    def __init__(self, frame_id: str = "base_link",
+                 orientation_covariance: ArrayLike | None = None,
+                 angular_velocity_covariance: ArrayLike | None = None,
+                 linear_acceleration_covariance: ArrayLike | None = None) -> None:
+        covs = [_cov9(c, what) for c, what in (
+            (orientation_covariance, "orientation"),
+            (angular_velocity_covariance, "angular velocity"),
+            (linear_acceleration_covariance, "linear acceleration"))]
+        if not all(math.isfinite(v) for c in covs for v in c):
+            raise ValueError("IMU covariances must be finite")
+        head = _string(frame_id, 8)  # after the stamp
+        head += b"\x00" * ((-(8 + len(head))) % 8)
+        zero2 = struct.pack("<2d", 0.0, 0.0)
+        # ... header.frame_id | orientation x, y | z, w | covariance, angular_velocity x, y |
+        # angular_velocity z | its covariance, linear_acceleration, its covariance
+        before_q = head + zero2
+        after_q = struct.pack("<9d", *covs[0]) + zero2
+        tail = struct.pack("<9d3d9d", *covs[1], 0.0, 0.0, 0.0, *covs[2])
+        self._struct = struct.Struct(f"<4siI{len(before_q)}s2d{len(after_q)}sd{len(tail)}s")
+        self._parts = (before_q, after_q, tail)
+
+    def __call__(self, stamp_ns: int, yaw: float, yaw_rate: float) -> bytes:
+        """The serialized message stamped ``stamp_ns`` [ns] (in ``[0, 2^31)`` s) with the
+        orientation of ``yaw`` [rad] and the yaw rate ``yaw_rate`` [rad/s] (written as
+        given, non-finite values included).
+
+        Raises
+        ------
+        ValueError
+            A stamp outside [0, 2^31) s.
+        """
+        sec, nsec = divmod(check_stamp_ns(stamp_ns), _NS)
+        _, _, qz, qw = yaw_to_quaternion(yaw)
+        before_q, after_q, tail = self._parts
+        return self._struct.pack(_LE_HEADER, sec, nsec, before_q, qz, qw, after_q,
+                                 float(yaw_rate), tail)
 
 
 _POSE_COV_DOUBLES = struct.Struct("<43d")  # pose (7), its covariance (36)

@@ -52,13 +52,8 @@ from sensor_msgs.msg import CameraInfo, Image, Imu, JointState
 from bsr_model.config import ConfigError, Param
 from bsr_model.dynamics import ModelDivergence
 from bsr_model.params import MODEL_PARAMS, ModelParams
-from bsr_ros.cdr import joint_state_from_cdr, odometry_cdr, restamp_cdr
-from bsr_ros.convert import (
-    make_diagnostic_array,
-    make_diagnostic_status,
-    ns_to_stamp,
-    yaw_to_quaternion,
-)
+from bsr_ros.cdr import ImuCdrWriter, joint_state_from_cdr, odometry_cdr, restamp_cdr
+from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, ns_to_stamp
 from bsr_ros.node_main import EXIT_FAILURE, NodeExit, run
 from bsr_ros.params import declare_and_validate
 from bsr_ros.qos import clock_qos, command_qos, diagnostics_qos, sensor_qos
@@ -213,16 +208,17 @@ class SimNode(Node):
         values = declare_and_validate(self, specs + self._camera.specs())
         self.model = ModelParams.from_flat(values)
         self.settings = SimSettings.from_flat(values)
-        # one Imu message, its constant fields set once: each step sets the stamp, the
-        # orientation and the rate (publishing serializes it, so reusing it is safe; a new
-        # message per step took ~30 us of the critical path)
-        imu = self._imu = Imu()
-        imu.header.frame_id = "base_link"
-        imu.orientation_covariance, imu.angular_velocity_covariance = (
-            np.diag([_VAR_FLOOR, _VAR_FLOOR, max(std**2, _VAR_FLOOR)]).ravel()
-            for std in (self.settings.yaw_noise_std_rad,
-                        self.settings.yaw_rate_noise_std_radps))
-        imu.linear_acceleration_covariance[0] = -1.0  # not measured
+        # the Imu published serialized, its constant fields (frame id, covariances) written
+        # once: setting the fields of an Imu message and rclpy's conversion of it took
+        # ~0.1 ms of the critical path (the IMU is what the localization needs first)
+        not_measured = np.zeros(9)
+        not_measured[0] = -1.0
+        self._imu_cdr = ImuCdrWriter(
+            "base_link",
+            *(np.diag([_VAR_FLOOR, _VAR_FLOOR, max(std**2, _VAR_FLOOR)]).ravel()
+              for std in (self.settings.yaw_noise_std_rad,
+                          self.settings.yaw_rate_noise_std_radps)),
+            not_measured)
         self.run_settings = rs = SimNodeSettings.from_flat(values)
         self.geometry = ThrusterGeometry.from_flat(values)
         use_sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -298,17 +294,10 @@ class SimNode(Node):
     # ------------------------------------------------------------------ publishing
     def _publish_measurements(self) -> None:
         stamp_ns = self._stamp_ns()
-        stamp = ns_to_stamp(stamp_ns)
-        yaw, rate = self.sim.imu()
-        imu = self._imu
-        imu.header.stamp = stamp
-        q = imu.orientation
-        q.x, q.y, q.z, q.w = yaw_to_quaternion(yaw)
-        imu.angular_velocity.z = rate
-        self._pub_imu.publish(imu)
+        self._pub_imu.publish(self._imu_cdr(stamp_ns, *self.sim.imu()))  # serialized
         # the image next (the loop waits for it), the ground truth (observers only) last
         if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
-            self._camera.publish(stamp, stamp_ns, self.sim.state)
+            self._camera.publish(ns_to_stamp(stamp_ns), stamp_ns, self.sim.state)
         if not self._started:
             self._observers_at_t0 = self._pub_gt.get_subscription_count()
         self._pub_gt.publish(odometry_cdr(stamp_ns, self.sim.state))  # serialized
