@@ -145,6 +145,15 @@ def test_tabulated_whole_pixels_equal_the_solve_and_invert_opencvs_projection() 
                                rtol=0, atol=1e-13)
     others = np.vstack([whole[:50] + 0.25, [[-1.0, 3.0], [w, 3.0], [3.0, h]]])
     np.testing.assert_array_equal(cam.pixel_to_pool(others), exact.pixel_to_pool(others))
+    # integer pixels (contours as OpenCV gives them) are the same whole pixels
+    for dtype in (np.int32, np.int64, np.uint16):
+        ints = whole.astype(dtype)
+        np.testing.assert_array_equal(cam.pixel_to_pool(ints), cam.pixel_to_pool(whole))
+        np.testing.assert_allclose(cam.pixel_to_pool(ints), exact.pixel_to_pool(whole),
+                                   rtol=0, atol=1e-12)
+    outside = np.array([[-1, 3], [w, 3], [3, h], [5, 5]], dtype=np.int32)
+    np.testing.assert_array_equal(cam.pixel_to_pool(outside),
+                                  exact.pixel_to_pool(outside.astype(float)))
     with pytest.raises(ValueError, match="finite"):
         cam.pixel_to_pool([[np.nan, 3.0]])
 

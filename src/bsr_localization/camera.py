@@ -534,6 +534,12 @@ class CameraModel:
         image and the tables exist, else None."""
         if self._pixel_table is None:
             return None
+        if isinstance(pixels, np.ndarray) and pixels.dtype.kind in "iu" and pixels.ndim == 2 \
+                and pixels.shape[1] == 2 and pixels.shape[0] > 0:
+            # integer pixels (contour vertices): whole and finite by type, bounds to check
+            if pixels.min() < 0 or not (pixels < self._table_limit).all():
+                return None
+            return pixels[:, 1], pixels[:, 0]
         px = np.asarray(pixels, dtype=float)
         if px.ndim != 2 or px.shape[1] != 2 or px.shape[0] == 0 or not np.isfinite(px).all():
             return None  # (the solve names what is wrong with non-finite pixels)

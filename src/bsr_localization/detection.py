@@ -193,11 +193,12 @@ class Detection:
         Area inside the outer contour [px^2].
     circularity : float
         ``4 pi A / P_hull^2`` [-].
-    contour_px : ndarray, shape (N, 2)
-        Outer contour (pixel centres of the boundary pixels) [px].
+    contour_px : ndarray, shape (N, 2), int32
+        Outer contour (pixel centres of the boundary pixels, whole pixels as
+        ``cv2.findContours`` gives them) [px].
     hole_px : tuple of float or None
         Area centroid of the largest hole [px], if any.
-    hole_contour_px : ndarray, shape (M, 2), or None
+    hole_contour_px : ndarray, shape (M, 2), int32, or None
         Contour of that hole [px].
     candidates : int
         How many blobs passed the checks (1 when unambiguous).
@@ -361,10 +362,10 @@ def detect_all(image: NDArray, settings: DetectionSettings | None = None,
                 hole, hole_area = contours[j], ha
             j = hier[j][0]
         ux, uy = _contour_centroid(c)
-        hole_pts = hole.reshape(-1, 2).astype(float) if hole is not None else None
+        # integer vertices: CameraModel.pixel_to_pool looks them up without a check each
+        hole_pts = hole.reshape(-1, 2) if hole is not None else None
         hole_c = _contour_centroid(hole) if hole is not None else None
-        det = Detection((ux, uy), float(area), float(circ), pts.astype(float), hole_c,
-                        hole_pts, 0)
+        det = Detection((ux, uy), float(area), float(circ), pts, hole_c, hole_pts, 0)
         found.append(((1 if hole is not None else 0, circ), det))
     found.sort(key=lambda kd: kd[0], reverse=True)
     n = len(found)
