@@ -288,6 +288,11 @@ def arc_step(x: NDArray, dt: float) -> tuple[NDArray, NDArray]:
     return np.array([X1, Y1, th1, u, r]), F
 
 
+_EYE5 = np.eye(5)
+_EYE5.setflags(write=False)
+_LEADING = {1: [0], 2: [0, 1], 3: [0, 1, 2]}
+
+
 class PoseEKF:
     """EKF over ``[x, y, theta, u, r]`` fusing camera fixes and IMU yaw / yaw rate.
 
@@ -452,13 +457,17 @@ class PoseEKF:
 
     def _update(self, z: NDArray, rows: list[int], R: NDArray, angle: list[bool]
                 ) -> tuple[bool, float]:
-        # H selects the state rows ``rows``: H P H^T and P H^T by indexing
-        nu = z - self._x[rows]
+        # H selects the state rows ``rows``: H P H^T and P H^T by indexing (a slice for
+        # leading rows, the camera's, which numpy takes without a fancy-index copy)
+        idx: list[int] | slice = rows
+        if rows == _LEADING.get(len(rows)):
+            idx = slice(0, len(rows))
+        nu = z - self._x[idx]
         for i, is_angle in enumerate(angle):
             if is_angle:
                 nu[i] = wrap_angle(nu[i])
-        PHt = self._P[:, rows]
-        S = PHt[rows] + R
+        PHt = self._P[:, idx]
+        S = PHt[idx] + R
         try:
             Sinv = np.linalg.inv(S)
         except np.linalg.LinAlgError:
@@ -468,8 +477,8 @@ class PoseEKF:
             return False, nis
         K = PHt @ Sinv
         self._x = self._x + K @ nu
-        IKH = np.eye(5)
-        IKH[:, rows] -= K
+        IKH = _EYE5.copy()
+        IKH[:, idx] -= K
         P = IKH @ self._P @ IKH.T + K @ R @ K.T
         self._P = 0.5 * (P + P.T)
         return True, nis
