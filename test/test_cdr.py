@@ -206,6 +206,48 @@ def test_imu_cdr_writer_is_what_rclpy_serializes(frame):
         ImuCdrWriter("imu", None, np.full(9, math.nan))
 
 
+def test_imu_from_cdr_reads_rclpys_serialization_and_a_big_endian_frame_by_hand():
+    from sensor_msgs.msg import Imu
+
+    from bsr_ros.cdr import imu_from_cdr
+
+    for frame in ("", "imu", "imu_link_with_a_long_name"):
+        msg = Imu()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 1234, 567_890_123
+        msg.header.frame_id = frame
+        q = RNG.normal(size=4)
+        msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = q
+        w, a = RNG.normal(size=3), RNG.normal(size=3)
+        msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = w
+        msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = a
+        covs = RNG.normal(size=(3, 9))
+        covs[2, 0] = -1.0
+        msg.orientation_covariance, msg.angular_velocity_covariance = covs[0], covs[1]
+        msg.linear_acceleration_covariance = covs[2]
+        v = imu_from_cdr(serialize_message(msg))
+        assert (v.stamp_ns, v.frame_id) == (1234 * 10**9 + 567_890_123, frame)
+        assert v.orientation == tuple(q)
+        assert tuple(v.angular_velocity) == tuple(w) and v.angular_velocity.z == w[2]
+        assert tuple(v.linear_acceleration) == tuple(a)
+        assert (v.orientation_covariance, v.angular_velocity_covariance,
+                v.linear_acceleration_covariance) == tuple(tuple(c) for c in covs)
+    # big endian, field by field: stamp 7 s 8 ns, frame "imu", yaw 0.5 about z, rate -0.25
+    body = struct.pack(">iI", 7, 8) + struct.pack(">I", 4) + b"imu\x00"
+    body += b"\x00" * ((-len(body)) % 8)
+    body += struct.pack(">4d", 0.0, 0.0, math.sin(0.25), math.cos(0.25))
+    body += struct.pack(">9d", *range(9)) + struct.pack(">3d", 0.0, 0.0, -0.25)
+    body += struct.pack(">9d", *[-1.0] + [0.0] * 8) + struct.pack(">12d", *[0.0] * 12)
+    v = imu_from_cdr(b"\x00\x00\x00\x00" + body)
+    assert v.stamp_ns == 7 * 10**9 + 8 and v.frame_id == "imu"
+    assert v.orientation[2:] == (math.sin(0.25), math.cos(0.25))
+    assert v.angular_velocity == (0.0, 0.0, -0.25) and v.angular_velocity_covariance[0] == -1.0
+    assert v.orientation_covariance == tuple(float(i) for i in range(9))
+    raw = serialize_message(Imu())
+    for bad in (raw[:-8], raw[:12], b"\x01\x01\x00\x00" + raw[4:], b""):
+        with pytest.raises(ValueError):
+            imu_from_cdr(bad)
+
+
 def test_joint_state_from_cdr_rereads_a_stream_and_notices_any_change():
     """Frames of one stream (the bytes but for stamp and efforts unchanged) are read at the
     offsets learnt from the first; a frame that differs anywhere else is parsed anew."""

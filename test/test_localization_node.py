@@ -114,6 +114,37 @@ def _camera_publishers(client: Any) -> tuple[Any, Any, Any]:
     return pubs
 
 
+def test_imu_reading_of_the_serialized_view_equals_that_of_the_message():
+    """The node reads its IMU readings serialized (bsr_ros.cdr.imu_from_cdr): the same yaw and
+    rate as from rclpy's message, with absent quantities (covariance[0] = -1), a
+    non-rotation and a non-finite rate."""
+    from rclpy.serialization import serialize_message
+
+    from bsr_localization.localization_node import imu_reading
+    from bsr_ros.cdr import imu_from_cdr
+
+    cases = []
+    for yaw, rate in ((0.3, -0.02), (-3.0, 0.5), (math.pi, 0.0)):
+        m = Imu()
+        m.orientation.z, m.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+        m.angular_velocity.z = rate
+        cases.append(m)
+    absent = Imu()
+    absent.orientation.w = 1.0
+    absent.orientation_covariance[0] = -1.0
+    absent.angular_velocity_covariance[0] = -1.0
+    zero_q = Imu()  # orientation (0, 0, 0, 0): no rotation
+    zero_q.orientation.w = 0.0
+    nan_rate = Imu()
+    nan_rate.angular_velocity.z = math.nan
+    for m in cases + [absent, zero_q, nan_rate]:
+        for offset in (0.0, 0.25):
+            assert imu_reading(imu_from_cdr(serialize_message(m)), offset) == \
+                imu_reading(m, offset)
+    assert imu_reading(absent) == (None, None)
+    assert imu_reading(zero_q)[0] is None and imu_reading(nan_rate)[1] is None
+
+
 def test_fixes_and_odometry_follow_a_rendered_pose_sequence(ros_domain, node_procs):
     node_procs.start_node("localization", "bsr_localization.localization_node")
     node_procs.wait_ready("localization", timeout=30)

@@ -52,8 +52,10 @@ from bsr_model.config import ConfigError, Param, validate
 from bsr_model.params import MODEL_PARAMS, ModelParams
 from bsr_ros.cdr import (
     ImageView,
+    ImuView,
     check_stamp_ns,
     image_from_cdr,
+    imu_from_cdr,
     odometry_cdr,
     pose_with_covariance_stamped_cdr,
 )
@@ -164,7 +166,8 @@ def image_to_array(msg: Any) -> NDArray[np.uint8]:
 
 
 def imu_reading(msg: Any, yaw_offset_rad: float = 0.0) -> tuple[float | None, float | None]:
-    """``(yaw [rad] in pool, yaw rate [rad/s])`` of a ``sensor_msgs/Imu``; either is ``None``
+    """``(yaw [rad] in pool, yaw rate [rad/s])`` of a ``sensor_msgs/Imu`` (or its
+    :class:`bsr_ros.cdr.ImuView`, which has the same field names); either is ``None``
     when the message marks it as absent (covariance[0] = -1), invalid or non-finite.
 
     The yaw is the Z-Y-X Euler yaw of the full orientation quaternion plus ``yaw_offset_rad``.
@@ -220,7 +223,9 @@ class LocalizationNode(Node):
         # IMU first: when both are ready in one wait, the reading is taken before the image;
         # camera_info after the image (the odometry waits for the image, not for the info,
         # which repeats the same intrinsics; a change takes effect from the next image)
-        self.create_subscription(Imu, "imu/data", self._on_imu, sensor_qos(50))
+        # serialized too (bsr_ros.cdr.imu_from_cdr: rclpy's deserialization of a reading took
+        # ~0.1 ms, and the image waits behind it when both are ready)
+        self.create_subscription(Imu, "imu/data", self._on_imu_raw, sensor_qos(50), raw=True)
         # serialized (bsr_ros.cdr.image_from_cdr reads the pixels in place: rclpy's typed
         # take deserialized each frame into a C message and copied it into a Python array)
         self.create_subscription(Image, "camera/image_raw", self._on_image_raw, sensor_qos(2),
@@ -307,12 +312,23 @@ class LocalizationNode(Node):
                                    f"{cam.fy}, cx {cam.cx}, cy {cam.cy}, "
                                    f"{cam.image_width}x{cam.image_height}")
 
-    def _on_imu(self, msg: Imu) -> None:
+    def _on_imu_raw(self, raw: bytes) -> None:
+        try:
+            view = imu_from_cdr(raw)
+        except ValueError as exc:
+            self.counts["imu_bad"] += 1
+            self._last_problem = f"IMU reading rejected: {exc}"
+            self.get_logger().warning(self._last_problem, throttle_duration_sec=5.0)
+            return
+        self._on_imu(view)
+
+    def _on_imu(self, msg: Any) -> None:
+        """An IMU reading: a ``sensor_msgs/Imu`` or its :class:`bsr_ros.cdr.ImuView`."""
         yaw, rate = imu_reading(msg, self.settings.imu_yaw_offset_rad)
         if yaw is None and rate is None:
             self.counts["imu_bad"] += 1
             return
-        ns = stamp_to_ns(msg.header.stamp)
+        ns = msg.stamp_ns if isinstance(msg, ImuView) else stamp_to_ns(msg.header.stamp)
         self.counts["imu"] += 1
         if (self._imu_fused_ns is not None and ns <= self._imu_fused_ns) or any(
                 r[0] == ns for r in self._imu[-8:]):

@@ -28,11 +28,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from .convert import _cov6, _diag_level, _finite_state, _fmt, quaternion_to_yaw, yaw_to_quaternion
 
-__all__ = ["STAMP_LIMIT_NS", "CdrReader", "ImageView", "ImuCdrWriter", "OdometryView",
-           "check_stamp_ns", "diagnostic_array_cdr", "image_from_cdr",
-           "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr", "odometry_from_cdr",
-           "pose_with_covariance_stamped_cdr", "restamp_cdr", "wrench_from_cdr",
-           "wrench_stamped_cdr"]
+__all__ = ["STAMP_LIMIT_NS", "CdrReader", "ImageView", "ImuCdrWriter", "ImuView", "OdometryView",
+           "Vector3View", "check_stamp_ns", "diagnostic_array_cdr", "image_from_cdr",
+           "imu_from_cdr", "joint_state_cdr", "joint_state_from_cdr", "odometry_cdr",
+           "odometry_from_cdr", "pose_with_covariance_stamped_cdr", "restamp_cdr",
+           "wrench_from_cdr", "wrench_stamped_cdr"]
 
 _NS = 1_000_000_000
 _LE_HEADER = b"\x00\x01\x00\x00"
@@ -415,6 +415,48 @@ class ImuCdrWriter:
         before_q, after_q, tail = self._parts
         return self._struct.pack(_LE_HEADER, sec, nsec, before_q, qz, qw, after_q,
                                  float(yaw_rate), tail)
+
+
+class Vector3View(NamedTuple):
+    """A ``geometry_msgs/Vector3`` read from CDR."""
+
+    x: float
+    y: float
+    z: float
+
+
+class ImuView(NamedTuple):
+    """The fields of a serialized ``sensor_msgs/Imu`` (see :func:`imu_from_cdr`), named as
+    the message's: stamp [ns], orientation quaternion ``(x, y, z, w)``, angular velocity
+    [rad/s], linear acceleration [m/s^2] (body axes) and their row-major covariances (9
+    each; ``-1`` first marks a quantity the IMU does not give)."""
+
+    stamp_ns: int
+    frame_id: str
+    orientation: tuple[float, float, float, float]
+    orientation_covariance: tuple[float, ...]
+    angular_velocity: Vector3View
+    angular_velocity_covariance: tuple[float, ...]
+    linear_acceleration: Vector3View
+    linear_acceleration_covariance: tuple[float, ...]
+
+
+def imu_from_cdr(raw: bytes) -> ImuView:
+    """Read a serialized ``sensor_msgs/Imu`` (plain CDR, either byte order) without rclpy's
+    deserialization (which builds the message and three covariance arrays: ~0.1 ms a reading
+    of the loop's localization, this ~10 us).
+
+    Raises
+    ------
+    ValueError
+        Not plain CDR, truncated, or a frame id that is not UTF-8.
+    """
+    rd = CdrReader(raw, "serialized IMU reading")
+    stamp = rd.stamp_ns()
+    frame = rd.string()
+    vals = rd.doubles(4 + 9 + 3 + 9 + 3 + 9)
+    return ImuView(stamp, frame, vals[0:4], vals[4:13], Vector3View(*vals[13:16]), vals[16:25],
+                   Vector3View(*vals[25:28]), vals[28:37])
 
 
 _POSE_COV_DOUBLES = struct.Struct("<43d")  # pose (7), its covariance (36)
