@@ -9,6 +9,7 @@ import scipy.linalg
 from scipy.integrate import solve_ivp
 
 from bsr_model import ConfigError, ModelDivergence, ModelParams, f, integrate, rk4_step
+from bsr_model.dynamics import rk4_floats
 from bsr_model.linearization import (
     continuous_jacobians,
     discretize_euler,
@@ -139,10 +140,16 @@ def _rk4_step_reference(x, tau, dt, p, substeps=10):
 def test_rk4_step_is_bit_identical_to_the_stagewise_reference(drag):
     p = ModelParams(drag=drag)
     rng = np.random.default_rng(11)
-    for _ in range(500):
+    for k in range(500):
         x = rng.normal(size=5) * [2.0, 2.0, 4.0, 0.3, 0.5]
         tau = (rng.uniform(-3, 3), rng.uniform(-0.086, 0.086))
+        if k % 4 == 0:  # signs of zero must come out as the reference has them
+            x[rng.random(5) < 0.5] = -0.0
+            x[rng.random(5) < 0.3] = 0.0
+            tau = (-0.0, 0.0) if k % 8 else (0.0, -0.0)
         dt = float(rng.choice([0.005, 0.05, 0.2]))
         n = int(rng.integers(1, 12))
-        np.testing.assert_array_equal(rk4_step(x, tau, dt, p, n),
-                                      _rk4_step_reference(x, tau, dt, p, n))
+        want = _rk4_step_reference(x, tau, dt, p, n).tobytes()
+        assert rk4_step(x, tau, dt, p, n).tobytes() == want  # (bytes: -0.0 is not 0.0)
+        assert rk4_step(x.tolist(), np.array(tau), dt, p, n).tobytes() == want
+        assert np.array(rk4_floats(*x.tolist(), *tau, dt, p, n)).tobytes() == want

@@ -224,9 +224,18 @@ def test_step_equals_the_plain_numpy_reference_bit_for_bit(drag):
                            initial_state=(1.0, 1.0, -0.0, 0.0, -0.0), substeps=6)
     sim = Simulator(p, settings, geo)
     rng = np.random.default_rng(2)
+    # the IMU noise: the third stream of the seed, one pair per sample (see the module doc)
+    imu_rng = np.random.default_rng(np.random.SeedSequence(4).spawn(3)[2])
+    n0, n1 = imu_rng.standard_normal(2)  # (the reading at t = 0)
+    assert bits(sim.imu()) == bits([wrap_angle(-0.0 + settings.yaw_noise_std_rad * n0),
+                                    -0.0 + settings.yaw_rate_noise_std_radps * n1])
     x = np.array(settings.initial_state)
     saturations = 0
     for k in range(300):
+        if k % 3 == 1:
+            sim.prepare()  # drawing ahead (as the node does) changes nothing
+        if k % 9 == 4:
+            sim.prepare()
         t = rng.uniform(-0.8, 0.8, 4)
         if k % 5 == 0:
             t[rng.integers(0, 4)] = -0.0
@@ -252,6 +261,10 @@ def test_step_equals_the_plain_numpy_reference_bit_for_bit(drag):
         assert bits(gt.current_mps) == bits(current) and bits(gt.wave) == bits(wave)
         assert gt.k == sim.k == k + 1 and gt.t == sim.t
         assert not gt.state.flags.writeable
+        n0, n1 = imu_rng.standard_normal(2)
+        yaw = wrap_angle(x[2] + settings.yaw_bias_rad + settings.yaw_noise_std_rad * n0)
+        rate = x[4] + settings.yaw_rate_bias_radps + settings.yaw_rate_noise_std_radps * n1
+        assert bits(sim.imu()) == bits([yaw, rate])
     assert sim.saturations == saturations > 0
 
 

@@ -19,6 +19,7 @@ __all__ = [
     "drag",
     "f",
     "integrate",
+    "rk4_floats",
     "rk4_step",
     "surge_drag",
     "yaw_drag",
@@ -82,35 +83,62 @@ def rk4_step(x: ArrayLike, tau: ArrayLike, dt: float, p: ModelParams,
     The yaw mode's time constant is ``a1/a2`` (about 17 ms), so the substep should stay
     well below 40 ms; the default 10 substeps of T = 50 ms give 5 ms.
     """
-    X, Y, th, u, r = (float(v) for v in x)
-    fu, fr = float(tau[0]), float(tau[1])
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (5,):
+        X, Y, th, u, r = x.tolist()  # (the simulator's state: floats without a loop)
+    else:
+        X, Y, th, u, r = (float(v) for v in x)
+    return np.array(rk4_floats(X, Y, th, u, r, float(tau[0]), float(tau[1]), dt, p, substeps))
+
+
+def rk4_floats(X: float, Y: float, th: float, u: float, r: float, fu: float, fr: float,
+               dt: float, p: ModelParams, substeps: int = 10
+               ) -> tuple[float, float, float, float, float]:
+    """:func:`rk4_step` on plain floats: the state ``X, Y, th, u, r`` advanced by ``dt`` [s]
+    with ``tau = (fu, fr)`` held, as a tuple (the same numbers, without the arrays).
+
+    Parameters
+    ----------
+    X, Y, th, u, r : float
+        State ``[x, y, theta, u, r]`` (m, m, rad, m/s, rad/s).
+    fu, fr : float
+        Input ``[Fu, Fr]`` (N, N*m).
+    dt : float
+        Step [s].
+    p : ModelParams
+        Model.
+    substeps : int
+        RK4 steps of ``dt / substeps`` each.
+
+    Returns
+    -------
+    tuple of 5 float
+        The state at ``t + dt``.
+    """
     b1, b2, b3 = p.b1, p.b2, p.b3_eff
     a1, a2, a3 = p.a1, p.a2, p.a3_eff
-    cos, sin = math.cos, math.sin
+    cos, sin, ab = math.cos, math.sin, abs
     h = dt / substeps
-    # the four stages of f written out (no function call per stage: 40 a step)
+    # the four stages of f written out (no function call per stage: 40 a step); 0.5 * h * r
+    # is (0.5 * h) * r and h / 6.0 * s is (h / 6.0) * s, so hh and h6 are the same numbers
+    hh, h6 = 0.5 * h, h / 6.0
     for _ in range(substeps):
-        k1x, k1y = u * cos(th), u * sin(th)
-        k1u = (fu - (b2 * u + b3 * u * abs(u))) / b1
-        k1r = (fr - (a2 * r + a3 * r * abs(r))) / a1
-        t2, u2, r2 = th + 0.5 * h * r, u + 0.5 * h * k1u, r + 0.5 * h * k1r
-        k2x, k2y = u2 * cos(t2), u2 * sin(t2)
-        k2u = (fu - (b2 * u2 + b3 * u2 * abs(u2))) / b1
-        k2r = (fr - (a2 * r2 + a3 * r2 * abs(r2))) / a1
-        t3, u3, r3 = th + 0.5 * h * r2, u + 0.5 * h * k2u, r + 0.5 * h * k2r
-        k3x, k3y = u3 * cos(t3), u3 * sin(t3)
-        k3u = (fu - (b2 * u3 + b3 * u3 * abs(u3))) / b1
-        k3r = (fr - (a2 * r3 + a3 * r3 * abs(r3))) / a1
+        k1u = (fu - (b2 * u + b3 * u * ab(u))) / b1
+        k1r = (fr - (a2 * r + a3 * r * ab(r))) / a1
+        t2, u2, r2 = th + hh * r, u + hh * k1u, r + hh * k1r
+        k2u = (fu - (b2 * u2 + b3 * u2 * ab(u2))) / b1
+        k2r = (fr - (a2 * r2 + a3 * r2 * ab(r2))) / a1
+        t3, u3, r3 = th + hh * r2, u + hh * k2u, r + hh * k2r
+        k3u = (fu - (b2 * u3 + b3 * u3 * ab(u3))) / b1
+        k3r = (fr - (a2 * r3 + a3 * r3 * ab(r3))) / a1
         t4, u4, r4 = th + h * r3, u + h * k3u, r + h * k3r
-        k4x, k4y = u4 * cos(t4), u4 * sin(t4)
-        k4u = (fu - (b2 * u4 + b3 * u4 * abs(u4))) / b1
-        k4r = (fr - (a2 * r4 + a3 * r4 * abs(r4))) / a1
-        X += h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        Y += h / 6.0 * (k1y + 2 * k2y + 2 * k3y + k4y)
-        th += h / 6.0 * (r + 2 * r2 + 2 * r3 + r4)
-        u += h / 6.0 * (k1u + 2 * k2u + 2 * k3u + k4u)
-        r += h / 6.0 * (k1r + 2 * k2r + 2 * k3r + k4r)
-    return np.array([X, Y, th, u, r])
+        k4u = (fu - (b2 * u4 + b3 * u4 * ab(u4))) / b1
+        k4r = (fr - (a2 * r4 + a3 * r4 * ab(r4))) / a1
+        X += h6 * (u * cos(th) + 2.0 * (u2 * cos(t2)) + 2.0 * (u3 * cos(t3)) + u4 * cos(t4))
+        Y += h6 * (u * sin(th) + 2.0 * (u2 * sin(t2)) + 2.0 * (u3 * sin(t3)) + u4 * sin(t4))
+        th += h6 * (r + 2.0 * r2 + 2.0 * r3 + r4)
+        u += h6 * (k1u + 2.0 * k2u + 2.0 * k3u + k4u)
+        r += h6 * (k1r + 2.0 * k2r + 2.0 * k3r + k4r)
+    return X, Y, th, u, r
 
 
 def check_state(x: NDArray, p: ModelParams, t: float | None = None) -> None:

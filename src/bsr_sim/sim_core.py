@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from bsr_model.config import ConfigError, Param, validate
-from bsr_model.dynamics import ModelDivergence, check_state, rk4_step
+from bsr_model.dynamics import ModelDivergence, check_state, rk4_floats, rk4_step
 from bsr_model.params import ModelParams
 from bsr_thrusters.geometry import ThrusterGeometry
 
@@ -422,6 +422,10 @@ class Simulator:
         self._last: GroundTruth | None = None  # built from _last_parts when asked for
         self._last_parts: tuple[Any, ...] = (0, 0.0, self._x, np.zeros(self.geometry.n),
                                              np.zeros(2), np.zeros(2), np.zeros(2))
+        # drawn ahead by prepare() (None: not yet): the next IMU noise pair, and the wave of
+        # the next whole step as (k, wave)
+        self._imu_noise: list[float] | None = None
+        self._wave_ahead: tuple[int, NDArray[np.float64]] | None = None
         self._draw_imu(float(self._x[2]), float(self._x[4]))
 
     # ------------------------------------------------------------------ read-outs
@@ -490,12 +494,16 @@ class Simulator:
         # np.clip(t, t_min, t_max) in plain floats (its C comparisons, so -0.0 clipped at a
         # bound of 0.0 gives 0.0 as there); a few numpy calls less per step
         clipped_f = []
+        n_sat = 0
         for v, lo, hi in zip(values, self._t_lo, self._t_hi, strict=True):
             v_lo = v if v > lo else lo
-            clipped_f.append(v_lo if v_lo < hi else hi)
-        self.saturations += sum(a != b for a, b in zip(clipped_f, values, strict=True))
+            c = v_lo if v_lo < hi else hi
+            if c != v:
+                n_sat += 1
+            clipped_f.append(c)
+        self.saturations += n_sat
         clipped = np.array(clipped_f)
-        self._step(self._E @ clipped, clipped)  # (ThrusterGeometry.wrench)
+        self._step_whole(self._E @ clipped, clipped)  # (ThrusterGeometry.wrench)
 
     def make_step_segments(self, segments: Sequence[tuple[float, ArrayLike]]) -> None:
         """One sample in which the thrusts change: ``segments`` = ``[(fraction, thrusts_n),
@@ -529,8 +537,71 @@ class Simulator:
             raise ValueError(f"tau must be 2 finite numbers [Fu, Fr], got {tau!r}")
         self._step(w, np.full(self.geometry.n, np.nan))
 
+    def prepare(self) -> None:
+        """Draw ahead what the next step takes that does not depend on its thrusts: the IMU
+        noise of the next sample and the wave over the next step.
+
+        Optional (a step draws them itself otherwise) and without effect on the run: the
+        same numbers in the same order. A caller in a loop can so take them off the time
+        between a command's arrival and the measurements it leads to.
+        """
+        if self._diverged is not None:
+            return
+        if self._imu_noise is None:
+            self._imu_noise = self._rng_imu.standard_normal(2).tolist()
+        if self._wave_ahead is None or self._wave_ahead[0] != self._k:
+            T = self.T
+            self._wave_ahead = (self._k, self.wave(self._k * T + 0.5 * T))
+
     def _step(self, tau: NDArray, thrusts: NDArray) -> None:
-        self._step_pieces([(1.0, tau, thrusts)])
+        self._step_whole(tau, thrusts)
+
+    def _step_whole(self, tau: NDArray, thrusts: NDArray) -> None:
+        """:meth:`_step_pieces` of one piece held over the whole step (the same numbers, in
+        plain floats: the simulator node's step)."""
+        if self._diverged is not None:
+            raise ModelDivergence(f"simulator stopped: {self._diverged}")
+        T, k = self.T, self._k
+        ahead = self._wave_ahead
+        if ahead is not None and ahead[0] == k:
+            wave = ahead[1]
+        else:
+            wave = self.wave(k * T + 0.5 * T)
+        self._wave_ahead = None
+        current = self._current
+        try:
+            fu, fr = tau.tolist()
+            wu, wr = wave.tolist()
+            cx, cy = current.tolist()
+            X, Y, th, u, r = rk4_floats(*self._x.tolist(), fu + wu, fr + wr, T, self.model,
+                                        self.settings.substeps)
+            x = [X + cx * T, Y + cy * T, th, u, r]
+            if not (all(map(math.isfinite, x)) and abs(u) <= self._u_valid):
+                check_state(np.array(x), self.model, (k + 1) * T)  # raises, saying why
+        except (ModelDivergence, ValueError, OverflowError, ZeroDivisionError) as exc:
+            self._fail(exc, (k + 1) * T)
+        self._advance_to(x, thrusts, tau, current, wave)
+
+    def _fail(self, exc: Exception, t_next: float) -> None:
+        msg = str(exc) if isinstance(exc, ModelDivergence) else (
+            f"integration failed at t = {t_next:.2f} s ({type(exc).__name__}: {exc})")
+        self._diverged = msg
+        raise ModelDivergence(msg) from exc
+
+    def _advance_to(self, x: list[float], thrusts: NDArray, tau: NDArray, current: NDArray,
+                    wave: NDArray) -> None:
+        """Take the checked state ``x`` at ``t + T`` and what led there; advance the
+        current and draw the IMU."""
+        s = self.settings
+        self._x = x1 = np.array(x)
+        self._k += 1
+        self._last = None
+        self._last_parts = (self._k, self.t, x1, thrusts, tau, current, wave)
+        if s.disturbance:
+            sd = s.current_std_mps * math.sqrt(1.0 - self._rho**2)
+            self._current = (self._cur_mean + (current - self._cur_mean) * self._rho
+                             + sd * self._rng_cur.standard_normal(2))
+        self._draw_imu(x[2], x[4])
 
     def _step_pieces(self, pieces: list[tuple[float, NDArray, NDArray]]) -> None:
         if self._diverged is not None:
@@ -558,23 +629,14 @@ class Simulator:
             if not (all(map(math.isfinite, x)) and abs(x[3]) <= self._u_valid):
                 check_state(np.array(x), self.model, t_next)  # raises, saying why
         except (ModelDivergence, ValueError, OverflowError, ZeroDivisionError) as exc:
-            msg = str(exc) if isinstance(exc, ModelDivergence) else (
-                f"integration failed at t = {t_next:.2f} s ({type(exc).__name__}: {exc})")
-            self._diverged = msg
-            raise ModelDivergence(msg) from exc
-        self._x = x1 = np.array(x)
-        self._k += 1
-        self._last = None
-        self._last_parts = (self._k, self.t, x1, thrusts, tau, current, wave)
-        if s.disturbance:
-            sd = s.current_std_mps * math.sqrt(1.0 - self._rho**2)
-            self._current = (self._cur_mean + (current - self._cur_mean) * self._rho
-                             + sd * self._rng_cur.standard_normal(2))
-        self._draw_imu(x[2], x[4])
+            self._fail(exc, t_next)
+        self._wave_ahead = None
+        self._advance_to(x, thrusts, tau, current, wave)
 
     def _draw_imu(self, theta: float, r: float) -> None:
         s = self.settings
-        n0, n1 = self._rng_imu.standard_normal(2).tolist()
+        noise, self._imu_noise = self._imu_noise, None
+        n0, n1 = noise if noise is not None else self._rng_imu.standard_normal(2).tolist()
         yaw = wrap_angle(theta + s.yaw_bias_rad + s.yaw_noise_std_rad * n0)
         rate = r + s.yaw_rate_bias_radps + s.yaw_rate_noise_std_radps * n1
         self._imu = (yaw, rate)

@@ -310,6 +310,7 @@ class SimNode(Node):
             # the next frame's pose-free part now, while the loop computes the command (in
             # real time once the command came: then it does not compete with the loop)
             self._camera.prepare_next()
+        self.sim.prepare()  # the next step's IMU noise and wave, likewise
 
     def _status(self) -> Any:
         rs = self.run_settings
