@@ -239,128 +239,219 @@ def _propagate_loop(Ad: NDArray, V: NDArray, X0: NDArray) -> NDArray:
     return out
 
 
-_TRIL: dict[int, NDArray] = {}
-
-
-def _tril(n: int) -> NDArray:
-    """Cached lower-triangular ones (with the diagonal)."""
-    if n not in _TRIL:
-        _TRIL[n] = np.tri(n)
-    return _TRIL[n]
-
-
-def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray,
-                  masks: tuple[NDArray, NDArray], p: ModelParams, with_next: bool
-                  ) -> tuple[NDArray, NDArray | None]:
+class _ZohCondenser:
     """Fused fast path of :func:`bsr_model.linearization.discretize_zoh`, the exponential-Euler
     nominal step and the condensing recursion, for the BSR's structure.
 
     Only the nine non-trivial entries of each ``Ad_k`` and the seven of each ``Bd_k`` are
     formed (closed-form ZOH, see :mod:`bsr_model.linearization`), and the increments'
     influence is propagated along the r -> theta -> (x, y) and u -> (x, y) chain with
-    cumulative products and sums. Returns ``TW`` (N, 5, 2 Nc + 1), the prediction
-    sensitivities with the free response as last column, and (when ``with_next``) the
-    nonlinear exponential-Euler successors of the nominal points (N, 5).
+    cumulative products and sums.
+
+    Fast path (the MPC calls this every step, and it was the largest part of a step):
+
+    * The per-step scalars are stacked (the surge and yaw rates, the x and y rows, the two
+      columns of ``Bd``), so each arithmetic step is one numpy call over the whole horizon.
+    * The states are held state-major, ``S[s, k, column]``, so each row's recursion is a
+      product or cumulative sum over a (N, 2 Nc + 1) block and the per-step coefficients
+      broadcast without transposes; one copy at the end gives the (N, 5, 2 Nc + 1) layout.
+    * All arrays are buffers allocated once.
+
+    (The u and r columns are propagated by one matrix product each, over all the columns as
+    in the plain formulation: BLAS may round a product differently when the same column sits
+    at another position of a narrower matrix, so the layout is kept.)
+
+    Every entry is formed by the same floating-point operations in the same order as the plain
+    per-row recursion (``a - b c`` as ``a + (-b) c``, and the skipped terms are exact zeros),
+    so the results equal those of the straightforward implementation to the bit, bar the sign
+    of some zeros.
+
+    Parameters
+    ----------
+    n : int
+        Prediction horizon N.
+    masks : tuple of ndarray, each shape (N, 2 Nc)
+        The (scaled) decision columns driving the surge force (even columns only) and the yaw
+        moment (odd columns only) at each step.
+    p : ModelParams
+        Model.
     """
-    T = p.T
-    th, u, r = lin_pts[:, 2], lin_pts[:, 3], lin_pts[:, 4]
-    N = lin_pts.shape[0]
-    ab = np.empty(2 * N)
-    np.abs(u, out=ab[:N])
-    np.abs(r, out=ab[N:])
-    au, ar = ab[:N].copy(), ab[N:].copy()  # |u|, |r|
-    ab[:N] *= 2.0 * p.b3_eff / p.b1
-    ab[:N] += p.b2 / p.b1
-    ab[N:] *= 2.0 * p.a3_eff / p.a1
-    ab[N:] += p.a2 / p.a1
-    e_, f1, f2, f3 = phi_functions(ab, T)  # surge (alpha) and yaw (beta) rates in one call
-    ea, pa1, pa2 = e_[:N], f1[:N], f2[:N]
-    eb, pb1, pb2, pb3 = e_[N:], f1[N:], f2[N:], f3[N:]
-    c, s = np.cos(th), np.sin(th)
-    us, uc = u * s, u * c
-    # Bd entries (Fu column: rows 0, 1, 3; Fr column: rows 0, 1, 2, 4)
-    b0u, b1u, b3u = c * pa2 / p.b1, s * pa2 / p.b1, pa1 / p.b1
-    b0r, b1r, b2r, b4r = -us * pb3 / p.a1, uc * pb3 / p.a1, pb2 / p.a1, pb1 / p.a1
-    nxt = None
-    if with_next:
-        gu = (tau_nom[:, 0] - (p.b2 + p.b3_eff * au) * u) / p.b1
-        gr = (tau_nom[:, 1] - (p.a2 + p.a3_eff * ar) * r) / p.a1
-        hT2 = 0.5 * T * T
-        nxt = lin_pts.copy()
-        nxt[:, 0] += T * uc - us * hT2 * r + c * pa2 * gu - us * pb3 * gr
-        nxt[:, 1] += T * us + uc * hT2 * r + s * pa2 * gu + uc * pb3 * gr
-        nxt[:, 2] += T * r + pb2 * gr
-        nxt[:, 3] += pa1 * gu
-        nxt[:, 4] += pb1 * gr
-    mu, mr = masks
-    C = mu.shape[1] + 1
-    ou, orr = off[:, 0], off[:, 1]
 
-    def inject(bu: NDArray | None, br: NDArray | None, extra: NDArray | None) -> NDArray:
-        v = np.empty((N, C))
-        if bu is not None and br is not None:
-            np.add(bu[:, None] * mu, br[:, None] * mr, out=v[:, :-1])
-            d = bu * ou + br * orr
-        elif bu is not None:
-            np.multiply(bu[:, None], mu, out=v[:, :-1])
-            d = bu * ou
-        else:
-            np.multiply(br[:, None], mr, out=v[:, :-1])
-            d = br * orr
-        v[:, -1] = d if extra is None else d + extra
-        return v
+    def __init__(self, n: int, masks: tuple[NDArray, NDArray], p: ModelParams) -> None:
+        mu, mr = (np.asarray(m_, dtype=float) for m_ in masks)
+        nz2 = mu.shape[1]
+        if (mu.shape != (n, nz2) or mr.shape != (n, nz2) or nz2 % 2
+                or np.any(mu[:, 1::2]) or np.any(mr[:, 0::2])):
+            raise ValueError("masks must be (N, 2 Nc), surge on even and yaw on odd columns")
+        self.n, self.p, self.T = n, p, p.T
+        m = nz2 // 2
+        C = nz2 + 1
+        self._m = m
+        self._mu = np.ascontiguousarray(mu[:, 0::2])  # (N, Nc)
+        self._mr = np.ascontiguousarray(mr[:, 1::2])
+        self._tril = np.tri(n)
+        # row 0 surge (alpha, from u), row 1 yaw (beta, from r)
+        self._rate_slope = np.array([[2.0 * p.b3_eff / p.b1], [2.0 * p.a3_eff / p.a1]])
+        self._rate_const = np.array([[p.b2 / p.b1], [p.a2 / p.a1]])
+        self._c1 = np.array([[p.b1], [p.a1]])
+        self._c2 = np.array([[p.b2], [p.a2]])
+        self._c3 = np.array([[p.b3_eff], [p.a3_eff]])
+        self._sign = np.array([[-1.0], [1.0]])
+        # ZOH input gains before the division by b1 (Fu) and a1 (Fr): (input, state, step);
+        # the structural zeros stay zero
+        self._G = np.zeros((2, 5, n))
+        self._B = np.zeros((2, 5, n))
+        self._BO = np.empty((2, 5, n))
+        self._free_inj = np.empty((5, n))
+        # the nonlinear successor's terms, T f_0 + (d/dtheta) hT2 r + B g (see run)
+        self._A = np.zeros((5, n))
+        self._Bc = np.zeros((5, n))
+        self._t5 = np.empty((5, n))
+        self._t5b = np.empty((5, n))
+        self._nxt = np.empty((5, n))
+        self._defect = np.zeros((5, n))  # the last node's defect stays zero
+        # states, state-major: S[s, k] = X_k row s (k = 0..N); the free column of S[:, 0]
+        # holds the initial deviation, all else of S[:, 0] is zero
+        self._S = np.zeros((5, n + 1, C))
+        # injections Bd_k (mask, offset and defect) of theta, u, r and of x, y; the columns
+        # of the other input stay zero
+        self._J = np.zeros((3, n, C))
+        self._Jxy = np.zeros((2, n, C))
+        self._th_inc = np.empty((n, C))
+        self._xy_inc = np.empty((2, n, C))
+        self._xy_tmp = np.empty((2, n, C))
+        self._TW = np.empty((n, 5, C))
 
-    tril = _tril(N)
+    def run(self, lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray,
+            with_next: bool) -> tuple[NDArray, NDArray | None]:
+        """Discretize about ``lin_pts`` (N, 5) and condense.
 
-    def first_order(a: NDArray, v: NDArray, x0: float) -> NDArray:
-        # K[k, i] = prod_{m=i+1..k} a_m = E_k / E_i with E_k = prod_{m<=k} a_m; over 25 steps
-        # E stays within about 1e-32 .. 1e7 (yaw decays by 0.054 per step), far inside float64
-        E = np.cumprod(a)
-        K = np.multiply.outer(E, 1.0 / E)
-        K *= tril
-        out = K @ v
-        if x0 != 0.0:
-            out[:, -1] += E * x0
-        return out
+        Parameters
+        ----------
+        lin_pts : ndarray, shape (N, 5)
+            Linearization points (the nominal states ``xbar_0..xbar_{N-1}``).
+        tau_nom : ndarray, shape (N, 2)
+            Nominal inputs (for the nonlinear successors).
+        off : ndarray, shape (N, 2)
+            Input offset of the free response (``tau_{-1} - taubar_k`` or ``-taubar_k``).
+        dx0 : ndarray, shape (5,)
+            Initial deviation from ``lin_pts[0]``.
+        with_next : bool
+            Also form the nonlinear exponential-Euler successors and the shooting defects.
 
-    # defects of the shooting nodes: F(xbar_k) - xbar_{k+1}; the last node's successor is
-    # its own nonlinear step, so its defect is zero
-    defect = (nxt[:-1] - lin_pts[1:]) if nxt is not None else None
+        Returns
+        -------
+        TW : ndarray, shape (N, 5, 2 Nc + 1)
+            Prediction sensitivities with the free response as last column. A buffer that
+            the next call overwrites.
+        nxt : ndarray, shape (N, 5), or None
+            The successors (only when ``with_next``; also a view of a buffer).
+        """
+        T, nz2 = self.T, 2 * self._m
+        S, J, G, B = self._S, self._J, self._G, self._B
+        ur = lin_pts[:, 3:5].T  # (2, N): u, r
+        aur = np.abs(ur)
+        lam = aur * self._rate_slope
+        lam += self._rate_const
+        e_, f1, f2, f3 = phi_functions(lam, T)  # row 0 surge (alpha), row 1 yaw (beta)
+        pa1, pb1 = f1
+        pa2, pb2, pb3 = f2[0], f2[1], f3[1]
+        th = lin_pts[:, 2]
+        cs = np.empty((2, self.n))
+        np.cos(th, out=cs[0])
+        np.sin(th, out=cs[1])
+        pu = cs * ur[0]  # (u cos th, u sin th)
+        qu = pu[::-1] * self._sign  # (-u sin th, u cos th): the d/dtheta column of rows x, y
+        # Bd = G / (b1, a1): Fu column rows 0, 1, 3; Fr column rows 0, 1, 2, 4
+        np.multiply(cs, pa2, out=G[0, 0:2])
+        G[0, 3] = pa1
+        np.multiply(qu, pb3, out=G[1, 0:2])
+        G[1, 2] = pb2
+        G[1, 4] = pb1
+        np.divide(G, self._c1[:, :, None], out=B)
+        # free response's input: Bd (tau_{-1} - taubar) (+ the defect below)
+        BO = self._BO
+        np.multiply(B, off.T[:, None, :], out=BO)
+        fi = self._free_inj
+        np.add(BO[0], BO[1], out=fi)
+        nxt = None
+        if with_next:
+            g = aur * self._c3
+            g += self._c2
+            g *= ur
+            np.subtract(tau_nom.T, g, out=g)
+            g /= self._c1  # (gu, gr): the input-driven accelerations
+            # successor xbar + ((A + Bc r) + G_u gu) + G_r gr, term by term in the order of
+            # the plain formulas (x: T u c - u s hT2 r + c pa2 gu - u s pb3 gr, ...)
+            A, Bc, t, t2 = self._A, self._Bc, self._t5, self._t5b
+            np.multiply(pu, T, out=A[0:2])
+            np.multiply(ur[1], T, out=A[2])
+            np.multiply(qu, 0.5 * T * T, out=Bc[0:2])
+            np.multiply(Bc, ur[1], out=t)
+            t += A
+            np.multiply(G[0], g[0], out=t2)
+            t += t2
+            np.multiply(G[1], g[1], out=t2)
+            t += t2
+            nxt = self._nxt
+            np.add(lin_pts.T, t, out=nxt)
+            # defects of the shooting nodes: F(xbar_k) - xbar_{k+1}; the last node's
+            # successor is its own nonlinear step, so its defect is zero
+            np.subtract(nxt[:, :-1], lin_pts[1:].T, out=self._defect[:, :-1])
+            fi += self._defect
+        # injections: Fu columns even, Fr columns odd, the free response last
+        J[:, :, -1] = fi[2:5]
+        np.multiply(B[1, 2::2, :, None], self._mr, out=J[0::2, :, 1:nz2:2])  # theta, r
+        np.multiply(B[0, 3, :, None], self._mu, out=J[1, :, 0:nz2:2])  # u
+        Jxy = self._Jxy
+        Jxy[:, :, -1] = fi[0:2]
+        np.multiply(B[0, 0:2, :, None], self._mu, out=Jxy[:, :, 0:nz2:2])
+        np.multiply(B[1, 0:2, :, None], self._mr, out=Jxy[:, :, 1:nz2:2])
+        S[:, 0, -1] = dx0
+        # u and r are first-order: K[k, i] = prod_{m=i+1..k} a_m = E_k / E_i with
+        # E_k = prod_{m<=k} a_m; over 25 steps E stays within about 1e-32 .. 1e7 (yaw decays
+        # by 0.054 per step), far inside float64. Both as one batched product.
+        E = np.multiply.accumulate(e_, axis=1)
+        K = E[:, :, None] * (1.0 / E)[:, None, :]
+        K *= self._tril
+        np.matmul(K, J[1:3], out=S[3:5, 1:])
+        x0u, x0r = float(dx0[3]), float(dx0[4])
+        if x0u != 0.0:
+            S[3, 1:, -1] += E[0] * x0u
+        if x0r != 0.0:
+            S[4, 1:, -1] += E[1] * x0r
+        # theta integrates r
+        thi = self._th_inc
+        np.multiply(pb1[:, None], S[4, :-1], out=thi)
+        thi += J[0]
+        np.add.accumulate(thi, axis=0, out=S[2, 1:])
+        if dx0[2] != 0.0:
+            S[2, 1:, -1] += dx0[2]
+        # x and y integrate ((a2 theta + a3 u) + a4 r) + injection
+        xyi, xyt = self._xy_inc, self._xy_tmp
+        np.multiply((qu * T)[:, :, None], S[None, 2, :-1], out=xyi)
+        np.multiply((cs * pa1)[:, :, None], S[None, 3, :-1], out=xyt)
+        xyi += xyt
+        np.multiply((qu * pb2)[:, :, None], S[None, 4, :-1], out=xyt)
+        xyi += xyt
+        xyi += Jxy
+        np.add.accumulate(xyi, axis=1, out=S[0:2, 1:])
+        if dx0[0] != 0.0 or dx0[1] != 0.0:
+            S[0:2, 1:, -1] += dx0[0:2, None]
+        TW = self._TW
+        np.copyto(TW, S[:, 1:].transpose(1, 0, 2))
+        return TW, (None if nxt is None else nxt.T)
 
-    def dcol(i: int) -> NDArray | None:
-        if defect is None:
-            return None
-        out = np.zeros(N)
-        out[:-1] = defect[:, i]
-        return out
 
-    r_next = first_order(eb, inject(None, b4r, dcol(4)), float(dx0[4]))
-    u_next = first_order(ea, inject(b3u, None, dcol(3)), float(dx0[3]))
-    r_cur = np.empty_like(r_next)
-    r_cur[0] = 0.0
-    r_cur[0, -1] = dx0[4]
-    r_cur[1:] = r_next[:-1]
-    u_cur = np.empty_like(u_next)
-    u_cur[0] = 0.0
-    u_cur[0, -1] = dx0[3]
-    u_cur[1:] = u_next[:-1]
-    th_next = np.cumsum(pb1[:, None] * r_cur + inject(None, b2r, dcol(2)), axis=0)
-    th_next[:, -1] += dx0[2]
-    th_cur = np.empty_like(th_next)
-    th_cur[0] = 0.0
-    th_cur[0, -1] = dx0[2]
-    th_cur[1:] = th_next[:-1]
-    out = np.empty((N, 5, C))
-    for row, (a2_, a3_, a4_, bu, br) in enumerate(((-us * T, c * pa1, -us * pb2, b0u, b0r),
-                                                   (uc * T, s * pa1, uc * pb2, b1u, b1r))):
-        inc = (a2_[:, None] * th_cur + a3_[:, None] * u_cur + a4_[:, None] * r_cur
-               + inject(bu, br, dcol(row)))
-        out[:, row, :] = np.cumsum(inc, axis=0)
-        out[:, row, -1] += dx0[row]
-    out[:, 2, :] = th_next
-    out[:, 3, :] = u_next
-    out[:, 4, :] = r_next
-    return out, nxt
+def _zoh_condense(lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray,
+                  masks: tuple[NDArray, NDArray], p: ModelParams, with_next: bool
+                  ) -> tuple[NDArray, NDArray | None]:
+    """One-off :class:`_ZohCondenser` run, returning fresh arrays: ``TW`` (N, 5, 2 Nc + 1),
+    the prediction sensitivities with the free response as last column, and (when
+    ``with_next``) the nonlinear exponential-Euler successors of the nominal points (N, 5)."""
+    TW, nxt = _ZohCondenser(lin_pts.shape[0], masks, p).run(lin_pts, tau_nom, off, dx0,
+                                                            with_next)
+    return TW.copy(), (None if nxt is None else nxt.copy())
 
 
 class LtvMpc:
@@ -451,10 +542,8 @@ class LtvMpc:
         self._A_idx = np.nonzero(pattern.T)
         Pmask = np.triu(np.ones((nz, nz), dtype=bool))
         self._P_idx = np.nonzero(Pmask.T)
-        # flat (row-major) positions of the CSC data in the dense matrices
-        self._P_flat = self._P_idx[1] * nz + self._P_idx[0]
+        # flat (row-major) positions of the CSC data in the dense matrix
         self._A_flat = self._A_idx[1] * nz + self._A_idx[0]
-        self._hdiag = np.arange(2 * M) * (2 * M + 1)
         self._Adense = np.zeros((self._m, nz))
         self._Adense[: fixed.shape[0]] = fixed
         self._Adense[-1, -1] = 1.0
@@ -466,6 +555,7 @@ class LtvMpc:
         r0, r1 = fixed.shape[0], fixed.shape[0] + n_soft
         self._soft = slice(r0, r1)
         self._Adense[self._soft, -1] = self._eps_col
+        self._build_step_buffers(soft_k, nc_, nw, r0, r1)
         # placeholder matrices with the full pattern (values set on the first update)
         A0 = sp.csc_matrix(self._A_mask.astype(float))
         if A0.nnz != self._A_idx[0].size:  # pragma: no cover - construction invariant
@@ -482,6 +572,78 @@ class LtvMpc:
             settings["time_limit"] = self.s.time_limit_s
         inf = np.full(self._m, np.inf)
         self._solver.setup(P=P0, q=np.zeros(nz), A=A0, l=-inf, u=inf, **settings)
+
+    def _build_step_buffers(self, soft_k: NDArray, nc_: int, nw: int, r0: int, r1: int
+                            ) -> None:
+        """Buffers and index arrays of the per-step QP data (see :meth:`step`).
+
+        The QP data (``q``, ``l``, ``u`` and the CSC values ``Px``, ``Ax``) live in arrays
+        allocated here; each step overwrites only the entries that change, in place. OSQP
+        copies them on ``update``, and nothing handed back to the caller aliases them.
+        """
+        N, M, nz = self.N, self.M, self.nz
+        nz2 = 2 * M
+        C = nz2 + 1
+        self._cond = _ZohCondenser(N, self._masks, self.p)
+        self._zeros5 = np.zeros(5)
+        # the shifted previous plan, its last input held
+        self._nom_idx = np.minimum(np.arange(1, N + 1), N - 1)
+        self._xbar = np.empty((N + 1, 5))
+        # OSQP minimizes 1/2 z'Pz + q'z: the factor 2 of P = 2 H and q = 2 g is folded into
+        # the weights (scaling by 2 is exact, so P and q are the same to the bit)
+        self._qdiag2 = 2.0 * self._qdiag
+        self._rdiag2 = 2.0 * self._rdiag
+        # P's CSC data (upper triangle, column by column): the first entries are H's upper
+        # triangle, then the slack column (zeros and 2 rho)
+        pc, pr = self._P_idx
+        n_h = int(np.count_nonzero(pc < nz2))
+        self._H_take = pr[:n_h] * nz2 + pc[:n_h]
+        self._Px = np.zeros(pc.size)
+        self._Px[-1] = 2.0 * self.s.rho
+        self._Px_head = self._Px[:n_h]
+        self._q = np.zeros(nz)
+        self._q_head = self._q[:nz2]
+        # A's CSC data: the fixed rows and the slack column are constant; the soft rows'
+        # Theta entries are gathered from the flat sensitivities TW (N, 5, C) each step
+        soft_s = np.concatenate([np.full(2 * nc_, 3), np.full(2 * nw, 0), np.full(2 * nw, 1)])
+        ac, ar = self._A_idx
+        var = (ar >= r0) & (ar < r1) & (ac < nz2)
+        self._Ax_var = np.flatnonzero(var)
+        self._Ax_src = soft_k[ar[var] - r0] * (5 * C) + soft_s[ar[var] - r0] * C + ac[var]
+        self._Ax = self._Adense.reshape(-1).take(self._A_flat)
+        # bounds: constant entries set here; the soft rows are constant - free response
+        lo, hi = np.empty(self._m), np.empty(self._m)
+        lo[:nz2], hi[:nz2] = -1.0, 1.0
+        lo[-1], hi[-1] = 0.0, np.inf
+        self._lo, self._hi = lo, hi
+        if self.incremental:  # the input box through the cumulative sum
+            self._lo_in = lo[nz2:2 * nz2].reshape(M, 2)
+            self._hi_in = hi[nz2:2 * nz2].reshape(M, 2)
+        self._tm2 = self._tm_tile.reshape(M, 2)
+        self._neg_tm2 = -self._tm2
+        cap, inf = self.s.u_cap, np.inf
+        lo_c = [-inf] * nc_ + [-cap] * nc_
+        hi_c = [cap] * nc_ + [inf] * nc_
+        if self.s.pool_walls:
+            m_ = self.s.wall_margin
+            for lo_b, hi_b in ((m_, self.s.pool_length - m_), (m_, self.s.pool_width - m_)):
+                lo_c += [-inf] * nw + [lo_b] * nw
+                hi_c += [hi_b] * nw + [inf] * nw
+        self._lo_soft_c, self._hi_soft_c = np.array(lo_c), np.array(hi_c)
+        # only the finite bounds depend on the free response (an infinite one stays infinite
+        # even for a non-finite prediction)
+        self._lo_var, self._hi_var = np.isfinite(lo_c), np.isfinite(hi_c)
+        lo[r0:r1], hi[r0:r1] = lo_c, hi_c
+        self._lo_soft, self._hi_soft = lo[r0:r1], hi[r0:r1]
+        self._soft_free = soft_k * 5 + soft_s
+        # warm start: the solution and the input boxes' duals shifted by one decision pair
+        self._zs_idx = np.r_[2:nz2, nz2 - 2:nz2, nz2]
+        ys_idx = np.arange(self._m)
+        ys_zero = []
+        for b in ((0, nz2) if self.incremental else (0,)):
+            ys_idx[b: b + nz2 - 2] = np.arange(b + 2, b + nz2)
+            ys_zero += [b + nz2 - 2, b + nz2 - 1]
+        self._ys_idx, self._ys_zero = ys_idx, np.array(ys_zero)
 
     def reset(self, tau_prev: ArrayLike | None = None) -> None:
         """Forget the plan; the previous input becomes ``tau_prev`` (default zero)."""
@@ -559,25 +721,28 @@ class LtvMpc:
         p, N, M = self.p, self.N, self.M
         xd, taud = reference.sample_grid(t, N + 1, p.T, p)
         x = x.copy()
-        x[2] = xd[0, 2] + wrap_angle(x[2] - xd[0, 2])
+        th_d = float(xd[0, 2])
+        x[2] = th_d + wrap_angle(float(x[2]) - th_d)
         # nominal trajectory
-        if self.s.linearization != "reference":
-            tau_nom = np.empty((N, 2))
-            tau_nom[:-1] = self.plan[1:]
-            tau_nom[-1] = self.plan[-1]
-        if self.s.linearization == "rollout":
+        lin = self.s.linearization
+        if lin != "reference":
+            tau_nom = self.plan.take(self._nom_idx, axis=0)
+        if lin == "rollout":
             xbar = self._rollout(x, tau_nom)
-            dx0 = np.zeros(5)
-        elif self.s.linearization == "shooting":
-            if self._pred_prev is None:
+            dx0 = self._zeros5
+        elif lin == "shooting":
+            pp = self._pred_prev
+            if pp is None:
                 xbar = self._rollout(x, tau_nom)
             else:
-                xbar = np.empty((N + 1, 5))
+                # a buffer: xbar is read within this step only (pred and free are new arrays)
+                xbar = self._xbar
                 xbar[0] = x
-                xbar[1:N] = self._pred_prev[1:]
-                turns = np.round((x[2] - self._pred_prev[0, 2]) / (2 * np.pi))
-                xbar[1:N, 2] += 2 * np.pi * turns
-            dx0 = np.zeros(5)
+                xbar[1:N] = pp[1:]
+                turns = round((float(x[2]) - float(pp[0, 2])) / (2 * math.pi))
+                if turns:
+                    xbar[1:N, 2] += 2 * math.pi * turns
+            dx0 = self._zeros5
         else:
             tau_nom = taud[:N]
             xbar = xd.copy()
@@ -585,9 +750,10 @@ class LtvMpc:
         lin_pts = xbar[:N]
         nz2 = 2 * M
         off = self.tau_prev - tau_nom if self.incremental else -tau_nom
-        shoot = self.s.linearization == "shooting" and self._pred_prev is not None
+        shoot = lin == "shooting" and self._pred_prev is not None
         if self.s.discretization == "zoh":
-            TW, nxt = _zoh_condense(lin_pts, tau_nom, off, dx0, self._masks, p, shoot)
+            # TW is the condenser's buffer, overwritten next step; nothing below keeps a view
+            TW, nxt = self._cond.run(lin_pts, tau_nom, off, dx0, shoot)
             if shoot:
                 xbar[N] = nxt[-1]
         else:  # the paper's forward Euler, for comparison (general matrices, a loop)
@@ -614,56 +780,28 @@ class LtvMpc:
         free = xbar[1:] + w
         err = (free - xd[1:]).reshape(-1)
         Tf = Theta.reshape(5 * N, nz2)
-        QT = self._qdiag[:, None] * Tf
+        # cost: P = 2 (Tf' Q Tf + R), q = 2 Tf' Q err, with the 2 in the weights (exact)
+        QT = self._qdiag2[:, None] * Tf
         H = Tf.T @ QT
-        H.reshape(-1)[self._hdiag] += self._rdiag
-        g = QT.T @ err
+        H.reshape(-1)[:: nz2 + 1] += self._rdiag2  # the diagonal, as a strided view
+        np.take(H, self._H_take, out=self._Px_head)
+        np.matmul(QT.T, err, out=self._q_head)
         if not self.incremental:
-            g -= self._rdiag * taud[:M].reshape(-1) / self._dvec
-        Pd = np.zeros((self.nz, self.nz))
-        Pd[:nz2, :nz2] = 2.0 * H
-        Pd[-1, -1] = 2.0 * self.s.rho
-        q = np.zeros(self.nz)
-        q[:nz2] = 2.0 * g
-        # constraints
-        A = self._Adense
-        lo = np.empty(self._m)
-        hi = np.empty(self._m)
-        lo[:nz2], hi[:nz2] = -1.0, 1.0
+            self._q_head -= self._rdiag2 * taud[:M].reshape(-1) / self._dvec
+        # constraints: the input box through the cumulative sum and the soft rows' bounds
+        # (constant - free response; -inf - f stays -inf), and the soft rows' Theta entries
+        lo, hi = self._lo, self._hi
         if self.incremental:
-            tp = np.empty(nz2)
-            tp.reshape(M, 2)[:] = self.tau_prev
-            lo[nz2:2 * nz2] = -self._tm_tile - tp
-            hi[nz2:2 * nz2] = self._tm_tile - tp
-        r0 = self._n_fixed
-        cap = self.s.u_cap
-        ck = self._cap_k
-        nck = ck.size
-        Tu = Theta[ck, 3, :]
-        fu = free[ck, 3]
-        A[r0: r0 + nck, :nz2] = Tu
-        A[r0 + nck: r0 + 2 * nck, :nz2] = Tu
-        lo[r0: r0 + nck], hi[r0: r0 + nck] = -np.inf, cap - fu
-        lo[r0 + nck: r0 + 2 * nck], hi[r0 + nck: r0 + 2 * nck] = -cap - fu, np.inf
-        if self.s.pool_walls:
-            m_ = self.s.wall_margin
-            wk = self._wall_k
-            nw = wk.size
-            bounds = ((0, m_, self.s.pool_length - m_), (1, m_, self.s.pool_width - m_))
-            rr = r0 + 2 * nck
-            for axis, lo_b, hi_b in bounds:
-                Tax = Theta[wk, axis, :]
-                fr = free[wk, axis]
-                A[rr: rr + nw, :nz2] = Tax
-                lo[rr: rr + nw], hi[rr: rr + nw] = -np.inf, hi_b - fr
-                A[rr + nw: rr + 2 * nw, :nz2] = Tax
-                lo[rr + nw: rr + 2 * nw], hi[rr + nw: rr + 2 * nw] = lo_b - fr, np.inf
-                rr += 2 * nw
-        lo[-1], hi[-1] = 0.0, np.inf
+            np.subtract(self._neg_tm2, self.tau_prev, out=self._lo_in)
+            np.subtract(self._tm2, self.tau_prev, out=self._hi_in)
+        fs = free.reshape(-1).take(self._soft_free)
+        np.subtract(self._lo_soft_c, fs, out=self._lo_soft, where=self._lo_var)
+        np.subtract(self._hi_soft_c, fs, out=self._hi_soft, where=self._hi_var)
+        Ax = self._Ax
+        Ax[self._Ax_var] = TW.reshape(-1).take(self._Ax_src)
         t_qp = time.perf_counter()
         solver = self._solver
-        solver.update(q=q, l=lo, u=hi, Px=Pd.reshape(-1).take(self._P_flat),
-                      Ax=A.reshape(-1).take(self._A_flat))
+        solver.update(q=self._q, l=lo, u=hi, Px=self._Px, Ax=Ax)
         if self._z_prev is not None:
             if self._y_prev is not None:
                 solver.warm_start(x=self._z_prev, y=self._y_prev)
@@ -682,16 +820,14 @@ class LtvMpc:
             return self._fallback(status, t_start, int(res.info.iter), qp_s)
         z = res.x
         # shift the solution for the next warm start
-        zs = np.concatenate([z[2:nz2], z[nz2 - 2: nz2], z[-1:]])
+        zs = z.take(self._zs_idx)
         if self.incremental:
             zs[nz2 - 2: nz2] = 0.0
         # and the duals of the two input boxes, which are indexed by the decision pair too
         # (this warm start halved the worst iteration counts; the state rows sit on a strided
         # grid, where a one-step shift has no counterpart, and keep their duals)
-        ys = res.y.copy()
-        for r0_ in ((0, nz2) if self.incremental else (0,)):
-            ys[r0_: r0_ + nz2 - 2] = res.y[r0_ + 2: r0_ + nz2]
-            ys[r0_ + nz2 - 2: r0_ + nz2] = 0.0
+        ys = res.y.take(self._ys_idx)
+        ys[self._ys_zero] = 0.0
         self._z_prev, self._y_prev = zs, ys
         dz = (z[:nz2] * self._dvec).reshape(M, 2)
         if self.incremental:
