@@ -53,7 +53,7 @@ from bsr_model.config import ConfigError, Param
 from bsr_model.dynamics import ModelDivergence
 from bsr_model.params import MODEL_PARAMS, ModelParams
 from bsr_ros.cdr import ImuCdrWriter, joint_state_from_cdr, odometry_cdr, restamp_cdr
-from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status, ns_to_stamp
+from bsr_ros.convert import make_diagnostic_array, make_diagnostic_status
 from bsr_ros.node_main import EXIT_FAILURE, NodeExit, run
 from bsr_ros.params import declare_and_validate
 from bsr_ros.qos import clock_qos, command_qos, diagnostics_qos, sensor_qos
@@ -66,6 +66,7 @@ __all__ = ["NODE_NAME", "CameraSeam", "SimNode", "main", "parse_thruster_command
 NODE_NAME = "simulator"
 #: Variance floor in the Imu covariances (a zero variance would claim a perfect sensor) [rad^2].
 _VAR_FLOOR = 1e-9
+_NS = 1_000_000_000
 
 
 def parse_thruster_command(got: Sequence[str], effort: Sequence[float],
@@ -165,9 +166,9 @@ class CameraSeam:
         """The camera's publishers (empty before :meth:`setup`)."""
         return [self._pub_image, self._pub_info] if self._renderer is not None else []
 
-    def publish(self, stamp: Any, stamp_ns: int, state: np.ndarray) -> None:
+    def publish(self, stamp_ns: int, state: np.ndarray) -> None:
         """Render ``state`` (its pose ``[x, y, theta]``) and publish image and info stamped
-        ``stamp`` (a ``builtin_interfaces/Time``; ``stamp_ns`` the same in ns).
+        ``stamp_ns`` [ns] (an int in ``[0, 2^31)`` s).
 
         The same stamp again (the t_0 measurements republished while the graph starts)
         republishes the same frame: rendering draws pixel noise, and drawing it a
@@ -183,7 +184,9 @@ class CameraSeam:
         msg, _ = self._slots[self._slot]
         self._renderer.draw(state[:3], self._next)
         self._next = None
-        msg.header.stamp = stamp
+        # the slot's own Time set in place (a new Time message took ~4 us)
+        st = msg.header.stamp
+        st.sec, st.nanosec = divmod(stamp_ns, _NS)
         self._pub_image.publish(msg)
         self._pub_info.publish(restamp_cdr(self._info_cdr, key))
         self._last = (key, msg)
@@ -297,7 +300,7 @@ class SimNode(Node):
         self._pub_imu.publish(self._imu_cdr(stamp_ns, *self.sim.imu()))  # serialized
         # the image next (the loop waits for it), the ground truth (observers only) last
         if self._camera_on and self.sim.k % self.run_settings.camera_every_n_steps == 0:
-            self._camera.publish(ns_to_stamp(stamp_ns), stamp_ns, self.sim.state)
+            self._camera.publish(stamp_ns, self.sim.state)
         if not self._started:
             self._observers_at_t0 = self._pub_gt.get_subscription_count()
         self._pub_gt.publish(odometry_cdr(stamp_ns, self.sim.state))  # serialized
