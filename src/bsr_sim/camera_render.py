@@ -202,6 +202,19 @@ class TopDownRenderer:
         self._center = camera.center.tolist()
         self._depth = camera.center[2] - camera.settings.marker_height_m  # [m]
         self._outline_n = (camera.R_cw[:2, :2] @ offsets.T) / self._depth  # (2, N)
+        # per-frame buffers (a renderer draws one frame at a time): the outlines in
+        # normalized coordinates (rows of it and of _outline_n per centre, so that a frame
+        # adds its centres as four scalars), the vertices at 1/16 px and, for cv2.fillPoly,
+        # each drawn outline's view of them with its grey level; the patch origin [px]
+        U, split = self._outline_n, self._spans[2][0]
+        self._xy = np.empty_like(U)
+        self._rows = tuple((U[i, lo:hi], self._xy[i, lo:hi])
+                           for lo, hi in ((0, split), (split, U.shape[1])) for i in (0, 1))
+        self._pts = np.empty((U.shape[1], 2), np.int32)
+        self._polys = tuple(([self._pts[a:b].reshape(-1, 1, 2)], level)
+                            for (a, b), level in zip(self._spans, self._levels(), strict=True)
+                            if level is not None)
+        self._origin = np.zeros((2, 1))
 
     # ------------------------------------------------------------------ drawing
     def _fill(self, img: NDArray, px: NDArray, level: int,
@@ -282,18 +295,20 @@ class TopDownRenderer:
         # redraw a patch larger by the blur margin, blur it, paste its inner part (with the
         # frame's noise window over it, as over the rest of the frame)
         patch = self._raw[pv0:pv1, pu0:pu1].copy()
-        # _fill's work (clip, 1/16 px rounding, int32) once for the three outlines, the
-        # clip only where it changes anything (vertices far off the image)
-        shifted = px - np.array([[float(pu0)], [float(pv0)]])
+        # _fill's work (clip, 1/16 px rounding, int32) once for the three outlines, in
+        # place and into the vertex buffer the outlines' views look at, the clip only where
+        # it changes anything (vertices far off the image)
         lo, hi, _, _ = cv2.minMaxLoc(px)
+        origin = self._origin
+        origin[0, 0], origin[1, 0] = pu0, pv0
+        np.subtract(px, origin, out=px)
         lim = 8.0 * max(self.camera.width, self.camera.height)
         if lo - max(pu0, pv0) < -lim or hi - min(pu0, pv0) > lim:
-            np.clip(shifted, -lim, lim, out=shifted)
-        shifted *= 1 << _SHIFT
-        pts = np.rint(shifted).T.astype(np.int32, order="C")  # (N, 2)
-        for (a, b), level in zip(self._spans, self._levels(), strict=True):
-            if level is not None:
-                cv2.fillPoly(patch, [pts[a:b].reshape(-1, 1, 2)], level, cv2.LINE_AA, _SHIFT)
+            np.clip(px, -lim, lim, out=px)
+        px *= 1 << _SHIFT
+        np.copyto(self._pts, np.rint(px, out=px).T, casting="unsafe")  # (integral: exact)
+        for pts, level in self._polys:
+            cv2.fillPoly(patch, pts, level, cv2.LINE_AA, _SHIFT)
         self._paste(patch, win, frame)
         return img
 
@@ -368,14 +383,13 @@ class TopDownRenderer:
         (r00, r01, _), (r10, r11, _), _ = R
         dx, dy = x - c[0], y - c[1]
         hdx, hdy = hx - c[0], hy - c[1]
-        cen = np.array([[(r00 * dx + r01 * dy) / d, (r00 * hdx + r01 * hdy) / d],
-                        [(r10 * dx + r11 * dy) / d, (r10 * hdx + r11 * hdy) / d]])
-        U = self._outline_n
-        split = self._spans[2][0]
-        xy = np.empty_like(U)
-        np.add(U[:, :split], cen[:, :1], out=xy[:, :split])
-        np.add(U[:, split:], cen[:, 1:], out=xy[:, split:])
-        return self.camera.normalized_to_pixels(xy)
+        # the centres in normalized coordinates, added to the offsets of their outlines
+        (u0, x0), (u1, x1), (u2, x2), (u3, x3) = self._rows
+        np.add(u0, (r00 * dx + r01 * dy) / d, out=x0)
+        np.add(u1, (r10 * dx + r11 * dy) / d, out=x1)
+        np.add(u2, (r00 * hdx + r01 * hdy) / d, out=x2)
+        np.add(u3, (r10 * hdx + r11 * hdy) / d, out=x3)
+        return self.camera.normalized_to_pixels(self._xy)
 
     @staticmethod
     def _pose(pose: ArrayLike) -> tuple[float, float, float]:
