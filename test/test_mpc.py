@@ -183,3 +183,142 @@ def test_fused_condensing_equals_matrix_exponentials_and_a_plain_recursion():
         inj[:, -1] = Bds[k] @ off[k] + defect[k]
         X = Ads[k] @ X + inj
         np.testing.assert_allclose(TW[k], X, atol=1e-10, rtol=1e-9)
+
+
+def _dense_reference_qp(ctrl, t, x, tr, plan, tau_prev, pred_prev):
+    """The improved MPC's QP (shooting nominal, ZOH, walls) written out densely from the
+    documented formulation: block matrix exponentials, the plain condensing recursion, dense
+    cost and constraint matrices."""
+    import scipy.linalg
+
+    from bsr_model.dynamics import f
+    from bsr_model.linearization import continuous_jacobians
+    from bsr_mpc.base import wrap_angle
+
+    p, s, N, M = ctrl.p, ctrl.s, ctrl.N, ctrl.M
+    nz2, nz = 2 * M, 2 * M + 1
+    xd, _ = tr.sample_grid(t, N + 1, p.T, p)
+    x = np.array(x, dtype=float)
+    x[2] = xd[0, 2] + wrap_angle(x[2] - xd[0, 2])
+    tau_nom = np.vstack([plan[1:], plan[-1:]])
+    xbar = np.empty((N + 1, 5))
+    xbar[0] = x
+    xbar[1:N] = pred_prev[1:]
+    xbar[1:N, 2] += 2 * np.pi * np.round((x[2] - pred_prev[0, 2]) / (2 * np.pi))
+    Ad, Bd, nxt = [], [], []
+    for k in range(N):
+        A, B = continuous_jacobians(xbar[k], p)
+        Mx = np.zeros((10, 10))
+        Mx[:5, :5], Mx[:5, 5:] = A, np.eye(5)
+        E = scipy.linalg.expm(Mx * p.T)
+        Ad.append(E[:5, :5])
+        Bd.append(E[:5, 5:] @ B)
+        nxt.append(xbar[k] + E[:5, 5:] @ f(xbar[k], tau_nom[k], p))
+    xbar[N] = nxt[-1]
+    # tau_k = tau_prev + sum_{j <= min(k, Nc-1)} D dz_j; x_{k+1} = xbar_{k+1} + dx_{k+1}
+    dvec = np.tile(np.array(p.dtau_max), M)
+    Theta = np.zeros((N, 5, nz2))
+    w = np.zeros((N, 5))
+    X, xw = np.zeros((5, nz2)), np.zeros(5)
+    for k in range(N):
+        sel = np.zeros((2, nz2))
+        for j in range(min(k, M - 1) + 1):
+            sel[:, 2 * j: 2 * j + 2] = np.diag(dvec[2 * j: 2 * j + 2])
+        defect = nxt[k] - xbar[k + 1] if k < N - 1 else np.zeros(5)
+        X = Ad[k] @ X + Bd[k] @ sel
+        xw = Ad[k] @ xw + Bd[k] @ (tau_prev - tau_nom[k]) + defect
+        Theta[k], w[k] = X, xw
+    free = xbar[1:] + w
+    Tf = Theta.reshape(5 * N, nz2)
+    Q = np.diag(np.tile(s.q, N))
+    R = np.diag(np.tile(s.r, M) * dvec**2)
+    P = np.zeros((nz, nz))
+    P[:nz2, :nz2] = 2.0 * (Tf.T @ Q @ Tf + R)
+    P[-1, -1] = 2.0 * s.rho
+    q = np.zeros(nz)
+    q[:nz2] = 2.0 * Tf.T @ Q @ (free - xd[1:]).reshape(-1)
+    rows, lo, hi = [], [], []
+
+    def add(row, lo_, hi_):
+        rows.append(row)
+        lo.append(lo_)
+        hi.append(hi_)
+
+    tm = np.tile(np.array(p.tau_max), M)
+    for i in range(nz2):  # |dz| <= 1
+        add(np.eye(nz)[i], -1.0, 1.0)
+    cums = np.kron(np.tril(np.ones((M, M))), np.eye(2)) * dvec
+    for i in range(nz2):  # |tau_prev + cumsum| <= tau_max
+        add(np.r_[cums[i], 0.0], -tm[i] - tau_prev[i % 2], tm[i] - tau_prev[i % 2])
+    ks = [k for k in range(N) if (k + 1) % s.constraint_stride == 0 or k == N - 1]
+    su, sw, m_ = s.slack_speed_scale, s.slack_wall_scale, s.wall_margin
+    for k in ks:  # u <= u_cap + su eps
+        add(np.r_[Theta[k, 3], -su], -np.inf, s.u_cap - free[k, 3])
+    for k in ks:  # u >= -u_cap - su eps
+        add(np.r_[Theta[k, 3], su], -s.u_cap - free[k, 3], np.inf)
+    for axis, length in ((0, s.pool_length), (1, s.pool_width)):
+        for k in ks:
+            add(np.r_[Theta[k, axis], -sw], -np.inf, length - m_ - free[k, axis])
+        for k in ks:
+            add(np.r_[Theta[k, axis], sw], m_ - free[k, axis], np.inf)
+    add(np.eye(nz)[-1], 0.0, np.inf)  # eps >= 0
+    return P, q, np.array(rows), np.array(lo), np.array(hi)
+
+
+def test_qp_data_equal_a_dense_reference_over_a_closed_loop_run():
+    """The QP data the improved MPC hands to OSQP (q, l, u and the CSC values of P and A)
+    against the formulation written out densely, at every step of a closed-loop run on the
+    pool square; and the returned plan and prediction are not overwritten by later steps."""
+    p = ModelParams()
+    tr = make_trajectory("pool_square", speed=0.2)
+    ctrl = LtvMpc(p, MpcSettings(pool_walls=True))
+    nz, m = ctrl.nz, ctrl._m
+    records, held = [], []
+    orig_step, orig_update = ctrl.step, ctrl._solver.update
+
+    def update(**kw):
+        records[-1]["qp"] = {k: np.array(v, copy=True) for k, v in kw.items()}
+        orig_update(**kw)
+
+    def step(t, x, ref):
+        pred = None if ctrl._pred_prev is None else ctrl._pred_prev.copy()
+        records.append(dict(t=t, x=np.array(x, copy=True), plan=ctrl.plan.copy(),
+                            tau_prev=ctrl.tau_prev.copy(), pred_prev=pred))
+        tau, info = orig_step(t, x, ref)
+        held.append((tau, tau.copy(), ctrl.plan, ctrl.plan.copy(), info.predicted,
+                     np.array(info.predicted, copy=True)))
+        return tau, info
+
+    ctrl._solver.update = update
+    ctrl.step = step
+    run = run_closed_loop(tr, ctrl, p)
+    assert not run.diverged and len(records) == len(run.t) > 700
+    checked = 0
+    for rec in records[::2]:  # every other step, to keep the test short
+        if rec["pred_prev"] is None or "qp" not in rec:
+            continue
+        P, q, A, lo, hi = _dense_reference_qp(ctrl, rec["t"], rec["x"], tr, rec["plan"],
+                                              rec["tau_prev"], rec["pred_prev"])
+        qp = rec["qp"]
+        Pd = np.zeros((nz, nz))
+        Pd[ctrl._P_idx[1], ctrl._P_idx[0]] = qp["Px"]
+        Ad = np.zeros((m, nz))
+        Ad[ctrl._A_idx[1], ctrl._A_idx[0]] = qp["Ax"]
+
+        def close(a, b, what):  # to 1e-12 of the largest entry (and the same infinities)
+            fin = np.isfinite(b)
+            scale = max(np.max(np.abs(b[fin])), 1.0)
+            np.testing.assert_array_equal(a[~fin], b[~fin], err_msg=what)
+            np.testing.assert_allclose(a[fin], b[fin], rtol=0, atol=1e-12 * scale, err_msg=what)
+
+        close(Pd, np.triu(P), "P")
+        close(qp["q"], q, "q")
+        close(Ad, A, "A")  # values and the sparsity pattern (zeros off the pattern)
+        close(qp["l"], lo, "l")
+        close(qp["u"], hi, "u")
+        checked += 1
+    assert checked >= len(records) // 2 - 2
+    for tau, tau0, plan, plan0, pred, pred0 in held:  # no returned array aliases a buffer
+        np.testing.assert_array_equal(tau, tau0)
+        np.testing.assert_array_equal(plan, plan0)
+        np.testing.assert_array_equal(pred, pred0)

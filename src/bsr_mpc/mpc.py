@@ -83,6 +83,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from bsr_model.config import Param, validate
 from bsr_model.linearization import (
+    _SMALL_Z,
     discretize_euler,
     discretize_zoh,
     exp_euler_step,
@@ -277,19 +278,18 @@ class _ZohCondenser:
         Model.
     """
 
-    def __init__(self, n: int, masks: tuple[NDArray, NDArray], p: ModelParams) -> None:
+    def __init__(self, n: int, masks: tuple[NDArray, NDArray], p: ModelParams,
+                 tail: int = 0) -> None:
         mu, mr = (np.asarray(m_, dtype=float) for m_ in masks)
         nz2 = mu.shape[1]
         if (mu.shape != (n, nz2) or mr.shape != (n, nz2) or nz2 % 2
                 or np.any(mu[:, 1::2]) or np.any(mr[:, 0::2])):
             raise ValueError("masks must be (N, 2 Nc), surge on even and yaw on odd columns")
         self.n, self.p, self.T = n, p, p.T
-        m = nz2 // 2
         C = nz2 + 1
-        self._m = m
+        self._nz2 = nz2
         self._mu = np.ascontiguousarray(mu[:, 0::2])  # (N, Nc)
         self._mr = np.ascontiguousarray(mr[:, 1::2])
-        self._tril = np.tri(n)
         # row 0 surge (alpha, from u), row 1 yaw (beta, from r)
         self._rate_slope = np.array([[2.0 * p.b3_eff / p.b1], [2.0 * p.a3_eff / p.a1]])
         self._rate_const = np.array([[p.b2 / p.b1], [p.a2 / p.a1]])
@@ -297,30 +297,71 @@ class _ZohCondenser:
         self._c2 = np.array([[p.b2], [p.a2]])
         self._c3 = np.array([[p.b3_eff], [p.a3_eff]])
         self._sign = np.array([[-1.0], [1.0]])
-        # ZOH input gains before the division by b1 (Fu) and a1 (Fr): (input, state, step);
-        # the structural zeros stay zero
-        self._G = np.zeros((2, 5, n))
-        self._B = np.zeros((2, 5, n))
+        # Inputs: the nominal states xbar_0..xbar_N (the step writes them here; run() uses
+        # xbar_0..xbar_{N-1}), the nominal inputs and the free response's input offset. Every
+        # view used per step is made here once.
+        self.xbar = np.zeros((n + 1, 5))
+        self.tau = np.zeros((n, 2))
+        self.off = np.zeros((n, 2))
+        lin = self.xbar[:n]
+        self._linT, self._lin1T = lin.T, self.xbar[1:n].T
+        self._ur, self._th, self._u, self._r = lin[:, 3:5].T, lin[:, 2], lin[:, 3], lin[:, 4]
+        self._tauT, self._offT = self.tau.T, self.off.T[:, None, :]
+        # (2, N) rows: surge, yaw
+        self._aur, self._lam, self._mz, self._absz = (np.empty((2, n)) for _ in range(4))
+        self._small = np.empty((2, n), dtype=bool)
+        self._phi0, self._phi3 = np.empty((2, n)), np.empty((2, n))
+        # ZOH input gains before the division by b1 (Fu) and a1 (Fr), (input, state, step),
+        # with two spare rows: phi_1 (pa1, pb1) and phi_2 (pa2, pb2) are computed straight
+        # into their places (pa1 = G[Fu, u], pb1 = G[Fr, r], pb2 = G[Fr, theta]); the
+        # structural zeros stay zero
+        gx = np.zeros((12, n))
+        self._G = gx[:10].reshape(2, 5, n)
+        self._phi1 = gx[3::6]  # rows 3, 9
+        self._phi2 = gx[11:6:-4]  # rows 11 (spare, pa2), 7
+        self._G00, self._G10 = self._G[0, 0:2], self._G[1, 0:2]
+        self._B = np.empty((2, 5, n))
+        self._B1_thr = self._B[1, 2::2, :, None]
+        self._B0_u = self._B[0, 3, :, None]
+        self._B0_xy, self._B1_xy = self._B[0, 0:2, :, None], self._B[1, 0:2, :, None]
         self._BO = np.empty((2, 5, n))
-        self._free_inj = np.empty((5, n))
-        # the nonlinear successor's terms, T f_0 + (d/dtheta) hT2 r + B g (see run)
-        self._A = np.zeros((5, n))
-        self._Bc = np.zeros((5, n))
-        self._t5 = np.empty((5, n))
-        self._t5b = np.empty((5, n))
+        self._fi = np.empty((5, n))
+        self._cs, self._pu, self._qu = np.empty((2, n)), np.empty((2, n)), np.empty((2, n))
+        self._pu_rev = self._pu[::-1]
+        self._g = np.empty((2, n))
+        # the nonlinear successor's terms: ((A + Bc r) + G_u gu) + G_r gr
+        self._A, self._Bc = np.zeros((5, n)), np.zeros((5, n))
+        self._t, self._GG = np.empty((5, n)), np.empty((2, 5, n))
         self._nxt = np.empty((5, n))
         self._defect = np.zeros((5, n))  # the last node's defect stays zero
         # states, state-major: S[s, k] = X_k row s (k = 0..N); the free column of S[:, 0]
         # holds the initial deviation, all else of S[:, 0] is zero
-        self._S = np.zeros((5, n + 1, C))
-        # injections Bd_k (mask, offset and defect) of theta, u, r and of x, y; the columns
-        # of the other input stay zero
-        self._J = np.zeros((3, n, C))
-        self._Jxy = np.zeros((2, n, C))
+        S = self._S = np.zeros((5, n + 1, C))
+        # injections Bd_k (mask, offset and defect) of theta, u, r; the other input's
+        # columns stay zero
+        J = self._J = np.zeros((3, n, C))
+        self._J_thr_in, self._J_u_in = J[0::2, :, 1:nz2:2], J[1, :, 0:nz2:2]
+        # x and y: the three propagated terms and the injection side by side, summed in one
+        # reduction in the plain formula's order ((a2 theta + a3 u) + a4 r) + injection
+        self._xys = np.zeros((2, 4, n, C))
+        self._xys_prod = self._xys[:, 0:3]
+        self._xy_inj = self._xys[:, 3]
+        self._xy_inj_even = self._xy_inj[:, :, 0:nz2:2]
+        self._xy_inj_odd = self._xy_inj[:, :, 1:nz2:2]
+        self._co = np.empty((2, 3, n))
+        self._co_b = self._co[:, :, :, None]
+        self._S_thur_cur = S[None, 2:5, :-1]
+        self._E, self._invE = np.empty((2, n)), np.empty((2, n))
+        self._K = np.zeros((2, n, n))  # the upper triangle stays zero
+        self._tril = np.tri(n, dtype=bool)
         self._th_inc = np.empty((n, C))
         self._xy_inc = np.empty((2, n, C))
-        self._xy_tmp = np.empty((2, n, C))
-        self._TW = np.empty((n, 5, C))
+        # the result (N, 5, C), followed by ``tail`` spare entries for the caller (the MPC
+        # keeps the constraint matrix's constant entries there, to gather A's CSC data from
+        # one array)
+        self._flat = np.zeros(n * 5 * C + tail)
+        self._TW = self._flat[: n * 5 * C].reshape(n, 5, C)
+        self._S_next_T = S[:, 1:].transpose(1, 0, 2)
 
     def run(self, lin_pts: NDArray, tau_nom: NDArray, off: NDArray, dx0: NDArray,
             with_next: bool) -> tuple[NDArray, NDArray | None]:
@@ -347,74 +388,93 @@ class _ZohCondenser:
         nxt : ndarray, shape (N, 5), or None
             The successors (only when ``with_next``; also a view of a buffer).
         """
-        T, nz2 = self.T, 2 * self._m
-        S, J, G, B = self._S, self._J, self._G, self._B
-        ur = lin_pts[:, 3:5].T  # (2, N): u, r
-        aur = np.abs(ur)
-        lam = aur * self._rate_slope
+        self.xbar[: self.n] = lin_pts
+        self.tau[:] = tau_nom
+        self.off[:] = off
+        return self.run_buffers(dx0, with_next)
+
+    def run_buffers(self, dx0: NDArray, with_next: bool) -> tuple[NDArray, NDArray | None]:
+        """:meth:`run` on the inputs already in ``xbar``, ``tau`` and ``off``."""
+        T = self.T
+        S, G, B = self._S, self._G, self._B
+        ur, lam, mz = self._ur, self._lam, self._mz
+        aur = np.abs(ur, out=self._aur)
+        np.multiply(aur, self._rate_slope, out=lam)
         lam += self._rate_const
-        e_, f1, f2, f3 = phi_functions(lam, T)  # row 0 surge (alpha), row 1 yaw (beta)
-        pa1, pb1 = f1
-        pa2, pb2, pb3 = f2[0], f2[1], f3[1]
-        th = lin_pts[:, 2]
-        cs = np.empty((2, self.n))
-        np.cos(th, out=cs[0])
-        np.sin(th, out=cs[1])
-        pu = cs * ur[0]  # (u cos th, u sin th)
-        qu = pu[::-1] * self._sign  # (-u sin th, u cos th): the d/dtheta column of rows x, y
+        # phi_0..phi_3 of both rates, the formulas of phi_functions in place
+        np.multiply(lam, -T, out=mz)  # -lam T, exactly the negation of lam T
+        e_, p1, p2, p3 = self._phi0, self._phi1, self._phi2, self._phi3
+        np.exp(mz, out=e_)
+        np.abs(mz, out=self._absz)
+        if np.less(self._absz, _SMALL_Z, out=self._small).any():
+            # near-zero rate somewhere: the series branch (rare)
+            for dst, src in zip((e_, p1, p2, p3), phi_functions(lam, T), strict=True):
+                dst[...] = src
+        else:
+            np.expm1(mz, out=p1)
+            p1 /= lam
+            np.negative(p1, out=p1)
+            np.subtract(T, p1, out=p2)
+            p2 /= lam
+            np.subtract(0.5 * T * T, p2, out=p3)
+            p3 /= lam
+        pa1, pb1 = p1
+        cs, pu, qu = self._cs, self._pu, self._qu
+        np.cos(self._th, out=cs[0])
+        np.sin(self._th, out=cs[1])
+        np.multiply(cs, self._u, out=pu)  # (u cos th, u sin th)
+        np.multiply(self._pu_rev, self._sign, out=qu)  # (-u sin th, u cos th): d/dtheta
         # Bd = G / (b1, a1): Fu column rows 0, 1, 3; Fr column rows 0, 1, 2, 4
-        np.multiply(cs, pa2, out=G[0, 0:2])
-        G[0, 3] = pa1
-        np.multiply(qu, pb3, out=G[1, 0:2])
-        G[1, 2] = pb2
-        G[1, 4] = pb1
+        np.multiply(cs, p2[0], out=self._G00)
+        np.multiply(qu, p3[1], out=self._G10)
         np.divide(G, self._c1[:, :, None], out=B)
         # free response's input: Bd (tau_{-1} - taubar) (+ the defect below)
-        BO = self._BO
-        np.multiply(B, off.T[:, None, :], out=BO)
-        fi = self._free_inj
+        BO, fi = self._BO, self._fi
+        np.multiply(B, self._offT, out=BO)
         np.add(BO[0], BO[1], out=fi)
         nxt = None
         if with_next:
-            g = aur * self._c3
+            g = self._g
+            np.multiply(aur, self._c3, out=g)
             g += self._c2
             g *= ur
-            np.subtract(tau_nom.T, g, out=g)
+            np.subtract(self._tauT, g, out=g)
             g /= self._c1  # (gu, gr): the input-driven accelerations
             # successor xbar + ((A + Bc r) + G_u gu) + G_r gr, term by term in the order of
             # the plain formulas (x: T u c - u s hT2 r + c pa2 gu - u s pb3 gr, ...)
-            A, Bc, t, t2 = self._A, self._Bc, self._t5, self._t5b
+            A, Bc, t, GG = self._A, self._Bc, self._t, self._GG
             np.multiply(pu, T, out=A[0:2])
-            np.multiply(ur[1], T, out=A[2])
+            np.multiply(self._r, T, out=A[2])
             np.multiply(qu, 0.5 * T * T, out=Bc[0:2])
-            np.multiply(Bc, ur[1], out=t)
+            np.multiply(Bc, self._r, out=t)
             t += A
-            np.multiply(G[0], g[0], out=t2)
-            t += t2
-            np.multiply(G[1], g[1], out=t2)
-            t += t2
+            np.multiply(G, g[:, None, :], out=GG)
+            t += GG[0]
+            t += GG[1]
             nxt = self._nxt
-            np.add(lin_pts.T, t, out=nxt)
+            np.add(self._linT, t, out=nxt)
             # defects of the shooting nodes: F(xbar_k) - xbar_{k+1}; the last node's
             # successor is its own nonlinear step, so its defect is zero
-            np.subtract(nxt[:, :-1], lin_pts[1:].T, out=self._defect[:, :-1])
+            np.subtract(nxt[:, :-1], self._lin1T, out=self._defect[:, :-1])
             fi += self._defect
         # injections: Fu columns even, Fr columns odd, the free response last
+        J = self._J
         J[:, :, -1] = fi[2:5]
-        np.multiply(B[1, 2::2, :, None], self._mr, out=J[0::2, :, 1:nz2:2])  # theta, r
-        np.multiply(B[0, 3, :, None], self._mu, out=J[1, :, 0:nz2:2])  # u
-        Jxy = self._Jxy
-        Jxy[:, :, -1] = fi[0:2]
-        np.multiply(B[0, 0:2, :, None], self._mu, out=Jxy[:, :, 0:nz2:2])
-        np.multiply(B[1, 0:2, :, None], self._mr, out=Jxy[:, :, 1:nz2:2])
+        np.multiply(self._B1_thr, self._mr, out=self._J_thr_in)  # theta, r
+        np.multiply(self._B0_u, self._mu, out=self._J_u_in)  # u
+        xy_inj = self._xy_inj
+        xy_inj[:, :, -1] = fi[0:2]
+        np.multiply(self._B0_xy, self._mu, out=self._xy_inj_even)
+        np.multiply(self._B1_xy, self._mr, out=self._xy_inj_odd)
         S[:, 0, -1] = dx0
         # u and r are first-order: K[k, i] = prod_{m=i+1..k} a_m = E_k / E_i with
         # E_k = prod_{m<=k} a_m; over 25 steps E stays within about 1e-32 .. 1e7 (yaw decays
         # by 0.054 per step), far inside float64. Both as one batched product.
-        E = np.multiply.accumulate(e_, axis=1)
-        K = E[:, :, None] * (1.0 / E)[:, None, :]
-        K *= self._tril
-        np.matmul(K, J[1:3], out=S[3:5, 1:])
+        E, invE = self._E, self._invE
+        np.multiply.accumulate(e_, axis=1, out=E)
+        np.divide(1.0, E, out=invE)
+        np.multiply(E[:, :, None], invE[:, None, :], out=self._K, where=self._tril)
+        np.matmul(self._K, J[1:3], out=S[3:5, 1:])
         x0u, x0r = float(dx0[3]), float(dx0[4])
         if x0u != 0.0:
             S[3, 1:, -1] += E[0] * x0u
@@ -428,18 +488,17 @@ class _ZohCondenser:
         if dx0[2] != 0.0:
             S[2, 1:, -1] += dx0[2]
         # x and y integrate ((a2 theta + a3 u) + a4 r) + injection
-        xyi, xyt = self._xy_inc, self._xy_tmp
-        np.multiply((qu * T)[:, :, None], S[None, 2, :-1], out=xyi)
-        np.multiply((cs * pa1)[:, :, None], S[None, 3, :-1], out=xyt)
-        xyi += xyt
-        np.multiply((qu * pb2)[:, :, None], S[None, 4, :-1], out=xyt)
-        xyi += xyt
-        xyi += Jxy
+        co = self._co
+        np.multiply(qu, T, out=co[:, 0])
+        np.multiply(cs, pa1, out=co[:, 1])
+        np.multiply(qu, p2[1], out=co[:, 2])
+        np.multiply(self._co_b, self._S_thur_cur, out=self._xys_prod)
+        xyi = np.add.reduce(self._xys, axis=1, out=self._xy_inc)
         np.add.accumulate(xyi, axis=1, out=S[0:2, 1:])
         if dx0[0] != 0.0 or dx0[1] != 0.0:
             S[0:2, 1:, -1] += dx0[0:2, None]
         TW = self._TW
-        np.copyto(TW, S[:, 1:].transpose(1, 0, 2))
+        np.copyto(TW, self._S_next_T)
         return TW, (None if nxt is None else nxt.T)
 
 
@@ -584,11 +643,28 @@ class LtvMpc:
         N, M, nz = self.N, self.M, self.nz
         nz2 = 2 * M
         C = nz2 + 1
-        self._cond = _ZohCondenser(N, self._masks, self.p)
+        # A's CSC data is gathered in one take from the condenser's result TW followed by A's
+        # constant entries (fixed rows, slack column)
+        ac, ar = self._A_idx
+        var = (ar >= r0) & (ar < r1) & (ac < nz2)
+        n_tw = N * 5 * C
+        a_const = self._Adense.reshape(-1).take(self._A_flat)
+        self._cond = _ZohCondenser(N, self._masks, self.p, tail=a_const.size)
+        self._cond._flat[n_tw:] = a_const
+        soft_s = np.concatenate([np.full(2 * nc_, 3), np.full(2 * nw, 0), np.full(2 * nw, 1)])
+        i_soft = ar[var] - r0
+        self._A_src = n_tw + np.arange(a_const.size)
+        self._A_src[var] = soft_k[i_soft] * (5 * C) + soft_s[i_soft] * C + ac[var]
+        self._Ax = np.empty(a_const.size)
+        TW = self._cond._TW
+        self._Tf = TW[:, :, :nz2].reshape(5 * N, nz2)  # a view
+        if not np.shares_memory(self._Tf, TW):  # pragma: no cover - numpy invariant
+            raise RuntimeError("Theta view of the condenser's result is a copy")
+        self._w = TW[:, :, -1]
         self._zeros5 = np.zeros(5)
+        self._dvec2 = self._dvec.reshape(M, 2)
         # the shifted previous plan, its last input held
         self._nom_idx = np.minimum(np.arange(1, N + 1), N - 1)
-        self._xbar = np.empty((N + 1, 5))
         # OSQP minimizes 1/2 z'Pz + q'z: the factor 2 of P = 2 H and q = 2 g is folded into
         # the weights (scaling by 2 is exact, so P and q are the same to the bit)
         self._qdiag2 = 2.0 * self._qdiag
@@ -603,14 +679,15 @@ class LtvMpc:
         self._Px_head = self._Px[:n_h]
         self._q = np.zeros(nz)
         self._q_head = self._q[:nz2]
-        # A's CSC data: the fixed rows and the slack column are constant; the soft rows'
-        # Theta entries are gathered from the flat sensitivities TW (N, 5, C) each step
-        soft_s = np.concatenate([np.full(2 * nc_, 3), np.full(2 * nw, 0), np.full(2 * nw, 1)])
-        ac, ar = self._A_idx
-        var = (ar >= r0) & (ar < r1) & (ac < nz2)
-        self._Ax_var = np.flatnonzero(var)
-        self._Ax_src = soft_k[ar[var] - r0] * (5 * C) + soft_s[ar[var] - r0] * C + ac[var]
-        self._Ax = self._Adense.reshape(-1).take(self._A_flat)
+        self._QT = np.empty((5 * N, nz2))
+        self._QT_T = self._QT.T
+        self._H = np.empty((nz2, nz2))
+        self._H_diag = self._H.reshape(-1)[:: nz2 + 1]
+        self._free = np.empty((N, 5))
+        self._free_flat = self._free.reshape(-1)
+        self._err = np.empty(5 * N)
+        self._err2 = self._err.reshape(N, 5)
+        self._fs = np.empty(r1 - r0)
         # bounds: constant entries set here; the soft rows are constant - free response
         lo, hi = np.empty(self._m), np.empty(self._m)
         lo[:nz2], hi[:nz2] = -1.0, 1.0
@@ -670,6 +747,18 @@ class LtvMpc:
             vals[i] = v
         return np.array(vals)
 
+    def _project_floats(self, v0: float, v1: float, prev: list[float]) -> tuple[float, float]:
+        """:meth:`_project` of ``(v0, v1)`` around ``prev``, unrolled, in plain floats."""
+        l0, l1 = self._lims
+        v0 = min(max(v0, -l0), l0)
+        v1 = min(max(v1, -l1), l1)
+        if self.incremental:
+            d0, d1 = self._dlims
+            p0, p1 = prev
+            v0 = min(max(min(max(v0, p0 - d0), p0 + d0), -l0), l0)
+            v1 = min(max(min(max(v1, p1 - d1), p1 + d1), -l1), l1)
+        return v0, v1
+
     def _rollout(self, x0: NDArray, taus: NDArray) -> NDArray:
         """Nonlinear nominal rollout by exponential Euler (exact for the linear part)."""
         p, T = self.p, self.p.T
@@ -723,20 +812,21 @@ class LtvMpc:
         x = x.copy()
         th_d = float(xd[0, 2])
         x[2] = th_d + wrap_angle(float(x[2]) - th_d)
-        # nominal trajectory
+        # nominal trajectory, written into the condenser's input buffers (xbar, tau_nom and
+        # off are read within this step only; pred and free are new arrays)
+        cond = self._cond
+        xbar, tau_nom, off = cond.xbar, cond.tau, cond.off
         lin = self.s.linearization
         if lin != "reference":
-            tau_nom = self.plan.take(self._nom_idx, axis=0)
+            np.take(self.plan, self._nom_idx, axis=0, out=tau_nom)
         if lin == "rollout":
-            xbar = self._rollout(x, tau_nom)
+            xbar[...] = self._rollout(x, tau_nom)
             dx0 = self._zeros5
         elif lin == "shooting":
             pp = self._pred_prev
             if pp is None:
-                xbar = self._rollout(x, tau_nom)
+                xbar[...] = self._rollout(x, tau_nom)
             else:
-                # a buffer: xbar is read within this step only (pred and free are new arrays)
-                xbar = self._xbar
                 xbar[0] = x
                 xbar[1:N] = pp[1:]
                 turns = round((float(x[2]) - float(pp[0, 2])) / (2 * math.pi))
@@ -744,16 +834,19 @@ class LtvMpc:
                     xbar[1:N, 2] += 2 * math.pi * turns
             dx0 = self._zeros5
         else:
-            tau_nom = taud[:N]
-            xbar = xd.copy()
+            tau_nom[...] = taud[:N]
+            xbar[...] = xd
             dx0 = x - xd[0]
         lin_pts = xbar[:N]
         nz2 = 2 * M
-        off = self.tau_prev - tau_nom if self.incremental else -tau_nom
+        if self.incremental:
+            np.subtract(self.tau_prev, tau_nom, out=off)
+        else:
+            np.negative(tau_nom, out=off)
         shoot = lin == "shooting" and self._pred_prev is not None
         if self.s.discretization == "zoh":
             # TW is the condenser's buffer, overwritten next step; nothing below keeps a view
-            TW, nxt = self._cond.run(lin_pts, tau_nom, off, dx0, shoot)
+            TW, nxt = cond.run_buffers(dx0, shoot)
             if shoot:
                 xbar[N] = nxt[-1]
         else:  # the paper's forward Euler, for comparison (general matrices, a loop)
@@ -773,19 +866,20 @@ class LtvMpc:
             V[:, :, -1] = drive
             X0 = np.zeros((5, nz2 + 1))
             X0[:, -1] = dx0
-            TW = _propagate_loop(Ad, V, X0)
-            TW[:, :, :nz2] *= self._dvec
-        Theta = TW[:, :, :nz2]
-        w = TW[:, :, -1]
-        free = xbar[1:] + w
-        err = (free - xd[1:]).reshape(-1)
-        Tf = Theta.reshape(5 * N, nz2)
+            TW_ = _propagate_loop(Ad, V, X0)
+            TW_[:, :, :nz2] *= self._dvec
+            TW = cond._TW
+            TW[...] = TW_
+        Tf, w = self._Tf, self._w  # views of TW: Theta as (5 N, 2 Nc) and the free response
+        free = np.add(xbar[1:], w, out=self._free)
+        err = self._err
+        np.subtract(free, xd[1:], out=self._err2)
         # cost: P = 2 (Tf' Q Tf + R), q = 2 Tf' Q err, with the 2 in the weights (exact)
-        QT = self._qdiag2[:, None] * Tf
-        H = Tf.T @ QT
-        H.reshape(-1)[:: nz2 + 1] += self._rdiag2  # the diagonal, as a strided view
+        QT = np.multiply(self._qdiag2[:, None], Tf, out=self._QT)
+        H = np.matmul(Tf.T, QT, out=self._H)
+        self._H_diag += self._rdiag2
         np.take(H, self._H_take, out=self._Px_head)
-        np.matmul(QT.T, err, out=self._q_head)
+        np.matmul(self._QT_T, err, out=self._q_head)
         if not self.incremental:
             self._q_head -= self._rdiag2 * taud[:M].reshape(-1) / self._dvec
         # constraints: the input box through the cumulative sum and the soft rows' bounds
@@ -794,11 +888,10 @@ class LtvMpc:
         if self.incremental:
             np.subtract(self._neg_tm2, self.tau_prev, out=self._lo_in)
             np.subtract(self._tm2, self.tau_prev, out=self._hi_in)
-        fs = free.reshape(-1).take(self._soft_free)
+        fs = np.take(self._free_flat, self._soft_free, out=self._fs)
         np.subtract(self._lo_soft_c, fs, out=self._lo_soft, where=self._lo_var)
         np.subtract(self._hi_soft_c, fs, out=self._hi_soft, where=self._hi_var)
-        Ax = self._Ax
-        Ax[self._Ax_var] = TW.reshape(-1).take(self._Ax_src)
+        Ax = np.take(cond._flat, self._A_src, out=self._Ax)
         t_qp = time.perf_counter()
         solver = self._solver
         solver.update(q=self._q, l=lo, u=hi, Px=self._Px, Ax=Ax)
@@ -829,20 +922,21 @@ class LtvMpc:
         ys = res.y.take(self._ys_idx)
         ys[self._ys_zero] = 0.0
         self._z_prev, self._y_prev = zs, ys
-        dz = (z[:nz2] * self._dvec).reshape(M, 2)
+        plan = np.empty((N, 2))  # a new array: the plan is kept by the caller too
+        taus = plan[:M]
+        np.multiply(z[:nz2].reshape(M, 2), self._dvec2, out=taus)
         if self.incremental:
-            taus = self.tau_prev + np.cumsum(dz, axis=0)
-        else:
-            taus = dz.copy()
-        plan = np.empty((N, 2))
-        plan[:M] = taus
-        plan[M:] = taus[-1]
-        tau_raw = plan[0]
-        tau = self._project(tau_raw, self.tau_prev)
-        d0, d1 = (tau - tau_raw).tolist()
-        clipped = max(abs(d0), abs(d1)) > 1e-12
+            np.add.accumulate(taus, axis=0, out=taus)
+            taus += self.tau_prev
+        plan[M:] = plan[M - 1]
+        # projection onto the exact limits, in plain floats (as _project)
+        r0_, r1_ = plan[0].tolist()
+        v0, v1 = self._project_floats(r0_, r1_, self.tau_prev.tolist())
+        clipped = max(abs(v0 - r0_), abs(v1 - r1_)) > 1e-12
+        tau = np.array((v0, v1))
         plan[0] = tau
-        pred = xbar[1:] + (Tf @ z[:nz2]).reshape(N, 5) + w
+        pred = np.add(xbar[1:], (Tf @ z[:nz2]).reshape(N, 5))
+        pred += w
         self.plan = plan
         self.tau_prev = tau
         self._pred_prev = pred
