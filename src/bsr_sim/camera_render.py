@@ -203,18 +203,22 @@ class TopDownRenderer:
         self._depth = camera.center[2] - camera.settings.marker_height_m  # [m]
         self._outline_n = (camera.R_cw[:2, :2] @ offsets.T) / self._depth  # (2, N)
         # per-frame buffers (a renderer draws one frame at a time): the outlines in
-        # normalized coordinates (rows of it and of _outline_n per centre, so that a frame
-        # adds its centres as four scalars), the vertices at 1/16 px and, for cv2.fillPoly,
-        # each drawn outline's view of them with its grey level; the patch origin [px]
+        # normalized coordinates (blocks of it and of _outline_n per centre, so that a frame
+        # adds its two centres in two calls), the vertices at 1/16 px and, for
+        # cv2.fillPoly, each drawn outline's view of them with its grey level; the patch
+        # origin [px]
         U, split = self._outline_n, self._spans[2][0]
         self._xy = np.empty_like(U)
-        self._rows = tuple((U[i, lo:hi], self._xy[i, lo:hi])
-                           for lo, hi in ((0, split), (split, U.shape[1])) for i in (0, 1))
+        self._centres = np.zeros((2, 2))  # columns: marker centre, hole centre
+        self._blocks = tuple((U[:, lo:hi], self._centres[:, i:i + 1], self._xy[:, lo:hi])
+                             for i, (lo, hi) in enumerate(((0, split), (split, U.shape[1]))))
         self._pts = np.empty((U.shape[1], 2), np.int32)
         self._polys = tuple(([self._pts[a:b].reshape(-1, 1, 2)], level)
                             for (a, b), level in zip(self._spans, self._levels(), strict=True)
                             if level is not None)
         self._origin = np.zeros((2, 1))
+        self._outer = self._spans[0] if s.robot_radius_m >= m.radius_m else self._spans[1]
+        self._lim = 8.0 * max(camera.width, camera.height)  # vertex clip [px] (as _fill)
 
     # ------------------------------------------------------------------ drawing
     def _fill(self, img: NDArray, px: NDArray, level: int,
@@ -278,14 +282,14 @@ class TopDownRenderer:
         """
         x, y, th = self._pose(pose)
         img = frame.pixels
-        s, m = self.settings, self.marker
+        m = self.marker
         hx = x + m.hole_offset_m * math.cos(th)
         hy = y + m.hole_offset_m * math.sin(th)
         # the three outlines projected at once: robot top, marker disc, hole
         px = self._project_outlines(x, y, hx, hy)  # (2, N): rows u, v [px]
         if not math.isfinite(px.sum()):  # (a pose so far off that the distortion overflowed)
             return self._draw_nonfinite(px, frame)
-        a, b = self._spans[0] if s.robot_radius_m >= m.radius_m else self._spans[1]
+        a, b = self._outer
         bu0, bu1, _, _ = cv2.minMaxLoc(px[0, a:b])  # the outer outline's bounding box
         bv0, bv1, _, _ = cv2.minMaxLoc(px[1, a:b])
         win = self._window(bu0, bv0, bu1, bv1, img.shape)
@@ -295,18 +299,17 @@ class TopDownRenderer:
         # redraw a patch larger by the blur margin, blur it, paste its inner part (with the
         # frame's noise window over it, as over the rest of the frame)
         patch = self._raw[pv0:pv1, pu0:pu1].copy()
-        # _fill's work (clip, 1/16 px rounding, int32) once for the three outlines, in
+        # _fill's work (shift, clip, 1/16 px rounding, int32) once for the three outlines, in
         # place and into the vertex buffer the outlines' views look at, the clip only where
         # it changes anything (vertices far off the image)
         lo, hi, _, _ = cv2.minMaxLoc(px)
-        origin = self._origin
+        origin, lim = self._origin, self._lim
         origin[0, 0], origin[1, 0] = pu0, pv0
         np.subtract(px, origin, out=px)
-        lim = 8.0 * max(self.camera.width, self.camera.height)
         if lo - max(pu0, pv0) < -lim or hi - min(pu0, pv0) > lim:
             np.clip(px, -lim, lim, out=px)
         px *= 1 << _SHIFT
-        np.copyto(self._pts, np.rint(px, out=px).T, casting="unsafe")  # (integral: exact)
+        np.rint(px.T, out=self._pts, casting="unsafe")  # (integral values: the cast is exact)
         for pts, level in self._polys:
             cv2.fillPoly(patch, pts, level, cv2.LINE_AA, _SHIFT)
         self._paste(patch, win, frame)
@@ -384,11 +387,13 @@ class TopDownRenderer:
         dx, dy = x - c[0], y - c[1]
         hdx, hdy = hx - c[0], hy - c[1]
         # the centres in normalized coordinates, added to the offsets of their outlines
-        (u0, x0), (u1, x1), (u2, x2), (u3, x3) = self._rows
-        np.add(u0, (r00 * dx + r01 * dy) / d, out=x0)
-        np.add(u1, (r10 * dx + r11 * dy) / d, out=x1)
-        np.add(u2, (r00 * hdx + r01 * hdy) / d, out=x2)
-        np.add(u3, (r10 * hdx + r11 * hdy) / d, out=x3)
+        cen = self._centres
+        cen[0, 0] = (r00 * dx + r01 * dy) / d
+        cen[1, 0] = (r10 * dx + r11 * dy) / d
+        cen[0, 1] = (r00 * hdx + r01 * hdy) / d
+        cen[1, 1] = (r10 * hdx + r11 * hdy) / d
+        for offsets, centre, out in self._blocks:
+            np.add(offsets, centre, out=out)
         return self.camera.normalized_to_pixels(self._xy)
 
     @staticmethod
