@@ -6,7 +6,9 @@ rounds all three outlines in one pass and adds the pixel noise as two saturating
 operations. Here the vertices are checked against ``cv2.projectPoints`` and the frames, pixel
 for pixel, against the drawing path it replaced (kept below as ``reference_draw``: every
 outline sampled in ``pool``, projected with ``CameraModel.project``, filled one by one, the
-noise added with ``cv2.add(..., dtype=CV_8U)`` of the int16 field).
+noise added with ``cv2.add(..., dtype=CV_8U)`` of the int16 field, and a wider window
+redrawn: the renderer's window reaches only as far past the robot as its anti-aliased edges
+and the blur kernel do).
 """
 
 from __future__ import annotations
@@ -71,14 +73,18 @@ def reference_draw(r: TopDownRenderer, pose: tuple[float, float, float],
     if not np.all(np.isfinite(bpx)):
         return img
     h, w = img.shape
-    pad = r._margin + 2
+    # the window and patch margins of that path (wider than the renderer's now: the frames
+    # must come out the same, only less is redrawn)
+    sigma = s.blur_sigma_px
+    margin = int(math.ceil(4.0 * sigma)) + 2 if sigma > 0 else 0
+    pad = margin + 2
     u0 = max(int(math.floor(bpx[:, 0].min())) - pad, 0)
     v0 = max(int(math.floor(bpx[:, 1].min())) - pad, 0)
     u1 = min(int(math.ceil(bpx[:, 0].max())) + pad + 1, w)
     v1 = min(int(math.ceil(bpx[:, 1].max())) + pad + 1, h)
     if u1 <= u0 or v1 <= v0:
         return img
-    e = r._margin
+    e = margin
     pu0, pv0 = max(u0 - e, 0), max(v0 - e, 0)
     pu1, pv1 = min(u1 + e, w), min(v1 + e, h)
     patch = r._raw[pv0:pv1, pu0:pu1].copy()

@@ -176,7 +176,13 @@ class TopDownRenderer:
                 self._fill(raw, project(_rectangle(0.3, y - half, POOL_LENGTH_M - 0.3,
                                                    y + half, 0.0)), s.lane_level)
         self._raw = raw
-        self._margin = int(math.ceil(4.0 * s.blur_sigma_px)) + 2 if s.blur_sigma_px > 0 else 0
+        # the blur's reach [px]: cv2.GaussianBlur of a uint8 image at ksize (0, 0) takes
+        # cvRound(6 sigma + 1) | 1 taps; a redrawn patch reaches that far past the window it
+        # pastes, the window as far past the robot's anti-aliased edges (which stay within
+        # a pixel or two of the vertices' bounding box)
+        ksize = int(np.rint(6.0 * s.blur_sigma_px + 1.0)) | 1 if s.blur_sigma_px > 0 else 1
+        self._margin = ksize // 2
+        self._pad = self._margin + 3
         self._background = self._blur(raw)
         self._noise: NDArray | None = None
         if s.noise_std > 0:
@@ -328,7 +334,7 @@ class TopDownRenderer:
         the patch ``(pu0, pv0, pu1, pv1)`` around it, larger by the blur margin; None if
         the window is empty (the robot out of view)."""
         h, w = shape
-        pad = self._margin + 2
+        pad = self._pad
         u0 = max(math.floor(bu0) - pad, 0)
         v0 = max(math.floor(bv0) - pad, 0)
         u1 = min(math.ceil(bu1) + pad + 1, w)
