@@ -287,7 +287,8 @@ def test_loop_rt_plan_rises_along_the_loop_and_refuses_bad_bases(monkeypatch) ->
 
 def test_node_process_runs_under_the_fifo_priority_it_is_given(ros_domain, node_procs) -> None:
     """BSR_RT_PRIO puts every thread of a node process (rclpy's and DDS's included) under
-    SCHED_FIFO at that priority; a bad value is reported and the node still starts."""
+    SCHED_FIFO at that priority, BSR_RT_PRIO_DDS its DDS threads only (Fast DDS's dds.*);
+    a bad value is reported and the node still starts."""
     import os
 
     cfg = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
@@ -301,6 +302,21 @@ def test_node_process_runs_under_the_fifo_priority_it_is_given(ros_domain, node_
     for tid in tids:
         assert os.sched_getscheduler(int(tid)) == os.SCHED_FIFO, tid
         assert os.sched_getparam(int(tid)).sched_priority == 12, tid
+    # an observer's: its DDS threads only (they take its messages as they come)
+    obs = node_procs.start_node("observer_prio", "bsr_thrusters.driver_node",
+                                params_files=[cfg], env=dict(ros_domain, BSR_RT_PRIO_DDS="13"))
+    obs.wait_for_line(r"^thruster_driver: ready\s*$", 30)
+    names = {}
+    for tid in os.listdir(f"/proc/{obs.pid}/task"):
+        with open(f"/proc/{obs.pid}/task/{tid}/comm") as fh:
+            names[int(tid)] = fh.read().strip()
+    dds = [t for t, n in names.items() if n.startswith("dds.")]
+    assert len(dds) >= 3 and obs.pid not in dds, names
+    for tid, name in names.items():
+        want = os.SCHED_FIFO if tid in dds else os.SCHED_OTHER
+        assert os.sched_getscheduler(tid) == want, (tid, name)
+        if tid in dds:
+            assert os.sched_getparam(tid).sched_priority == 13, (tid, name)
     bad = node_procs.start_node("bad_prio", "bsr_thrusters.driver_node", params_files=[cfg],
                                 env=dict(ros_domain, BSR_RT_PRIO="0"))
     bad.wait_for_line(r"^thruster_driver: ready\s*$", 30)  # the same node, started anyway

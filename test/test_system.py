@@ -90,9 +90,11 @@ def _ground_truth(out: Path) -> np.ndarray:
 def test_lockstep_runs_are_deterministic_for_a_seed(ros_domain, tmp_path):
     cfg = _config(tmp_path, "cfg.yaml", {"simulator": {"sim.disturbance.enabled": True}})
     outs = []
-    for k in range(2):
+    # the second run with the loop under SCHED_FIFO (BSR_LOCKSTEP_FIFO=1): scheduling changes
+    # when things run, never what they compute
+    for k, env in enumerate((ros_domain, dict(ros_domain, BSR_LOCKSTEP_FIFO="1"))):
         out = tmp_path / f"out{k}"
-        res = _launch(ros_domain, "--trajectory", "pool_line", "--duration", "6", "--seed", "7",
+        res = _launch(env, "--trajectory", "pool_line", "--duration", "6", "--seed", "7",
                       "--config", str(cfg), "--out", str(out), "--json",
                       "--log-dir", str(tmp_path / f"logs{k}"))
         assert res.returncode == 0, res.stderr[-3000:]

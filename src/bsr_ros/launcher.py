@@ -42,6 +42,7 @@ from bsr_sim.runner import (
 
 from .procs import (
     CPUS_ENV,
+    RT_PRIO_DDS_ENV,
     RT_PRIO_ENV,
     CpuLatencyRequest,
     ProcessDiedError,
@@ -71,6 +72,9 @@ def default_config(name: str = "sim.yaml") -> Path:
 
 #: Niceness of the launcher's monitor thread in lockstep (it only observes the loop).
 MONITOR_NICE = 10
+#: Environment variable: ``1`` runs a lockstep loop under SCHED_FIFO as well (see
+#: :func:`bsr_ros.procs.loop_rt_plan`); the default leaves lockstep time-shared
+LOCKSTEP_FIFO_ENV = "BSR_LOCKSTEP_FIFO"
 #: Lockstep: the monitor takes its messages in batches, every this many seconds [s]: woken
 #: for each (ground truth, camera fix, diagnostics: three a step) it took a core from the
 #: loop's nodes three times a step (lockstep 7.6-8.1x woken against 8.7-8.8x batched, two
@@ -531,20 +535,28 @@ def launch_sim(args: argparse.Namespace) -> int:
     loop = ["simulator", "localization", "controller", "thruster_driver"]
     pins = loop_cpu_plan(loop)
     # real time: the loop's nodes under SCHED_FIFO, rising along the loop (loop_rt_plan;
-    # BSR_RT_PRIORITY=off leaves them to the default scheduler); the observers (monitor,
-    # trajectory publisher, recorder) keep the default scheduler. Not in lockstep: there the
-    # loop runs flat out, and an observer on the default scheduler then fell behind and lost
-    # messages (a recorder lost thruster commands), where time sharing lets it keep up
+    # BSR_RT_PRIORITY=off leaves them to the default scheduler). Lockstep only with
+    # BSR_LOCKSTEP_FIFO=1 (LOCKSTEP_FIFO_ENV): there the loop runs flat out, and takes the
+    # CPUs from everything time-shared beside it, a test client's or a user's tools as well
+    # (faster, but their clocks and deliveries lag). The observers (monitor, trajectory
+    # publisher, recorder) keep the default scheduler, but the monitor's and the recorder's
+    # DDS threads run one priority above the loop: an observer entirely on the default
+    # scheduler fell behind a loop under SCHED_FIFO and lost messages (a recorder lost
+    # thruster commands)
     try:
-        prios = {} if lockstep else loop_rt_plan(loop)
+        prios = (loop_rt_plan(loop) if not lockstep or os.environ.get(LOCKSTEP_FIFO_ENV) == "1"
+                 else {})
     except ValueError as exc:
         print(f"bsr-launch: {exc}", file=sys.stderr)
         return 2
+    observer_dds_prio = str(max(int(v) for v in prios.values()) + 1) if prios else None
 
     def node_env(name: str) -> dict[str, str]:
         extra = {CPUS_ENV: pins[name]} if name in pins else {}
         if name in prios:
             extra[RT_PRIO_ENV] = prios[name]
+        if name == "recorder" and observer_dds_prio is not None:
+            extra[RT_PRIO_DDS_ENV] = observer_dds_prio
         return dict(env, **extra) if extra else env
 
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="bsr-launch-"))
@@ -559,12 +571,12 @@ def launch_sim(args: argparse.Namespace) -> int:
                                 "record.duration_s": float(duration)}
         nodes.append("recorder")
     overrides.write_text(_overrides_yaml({n: {**shared, **per_node[n]} for n in nodes}))
-    # lockstep: the monitor (an observer) runs niced; in real time it times the commands'
-    # arrival, which must not wait for a core: its DDS threads run one priority above the
-    # loop, its own thread on the default scheduler
+    # the monitor's DDS threads run one priority above the loop (in real time they time the
+    # commands' arrival, which must not wait for a core; in lockstep they keep up with the
+    # loop), its own thread on the default scheduler, in lockstep niced and taking batches
     mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE,
                    batch_s=0.0 if args.realtime else MONITOR_BATCH_S,
-                   dds_rt_prio=(max(int(v) for v in prios.values()) + 1) if prios else None)
+                   dds_rt_prio=int(observer_dds_prio) if observer_dds_prio else None)
     if mon.dds_rt_note:
         print(f"bsr-launch: monitor: {mon.dds_rt_note}", file=sys.stderr)
     group = ProcessGroup(log_dir, env=env)
@@ -591,7 +603,8 @@ def launch_sim(args: argparse.Namespace) -> int:
         if args.record:  # the recorder first: it must miss nothing
             from .recorder import RECORDER_MODULE
 
-            group.start_node("recorder", RECORDER_MODULE, params_files=[cfg, overrides])
+            group.start_node("recorder", RECORDER_MODULE, params_files=[cfg, overrides],
+                             env=node_env("recorder"))
             group.wait_ready("recorder", timeout=60.0)
         order = list(SIM_NODES) if lockstep else [n for n in SIM_NODES
                                                   if n[0] == "trajectory_publisher"] + [

@@ -31,7 +31,7 @@ from typing import Any
 
 from bsr_model.config import ConfigError
 
-from .procs import CPUS_ENV, EXIT_CONFIG, EXIT_FAILURE, RT_PRIO_ENV, ready_line
+from .procs import CPUS_ENV, EXIT_CONFIG, EXIT_FAILURE, RT_PRIO_DDS_ENV, RT_PRIO_ENV, ready_line
 from .spin import spin
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILURE", "NodeExit", "run"]
@@ -67,6 +67,15 @@ def _threads() -> list[int]:
     return [int(t) for t in os.listdir("/proc/self/task")]
 
 
+def _thread_name(tid: int) -> str:
+    """The kernel's name of a thread of this process (Fast DDS names its own ``dds.*``)."""
+    try:
+        with open(f"/proc/self/task/{tid}/comm") as fh:
+            return fh.read().strip()
+    except OSError:  # the thread ended
+        return ""
+
+
 def _apply_cpus(label: str) -> None:
     """Apply ``BSR_CPUS`` (CPU affinity) to every thread of this process, before rclpy starts
     its (and DDS's) threads so that they all inherit it; a value that cannot be applied is
@@ -83,21 +92,26 @@ def _apply_cpus(label: str) -> None:
 
 
 def _apply_rt_priority(label: str) -> None:
-    """Apply ``BSR_RT_PRIO`` (SCHED_FIFO priority) to every thread of this process, once the
+    """Apply ``BSR_RT_PRIO`` (SCHED_FIFO priority) to every thread of this process, and
+    ``BSR_RT_PRIO_DDS`` to its DDS threads only (an observer's: Fast DDS names its threads
+    ``dds.*``; the node's own threads, e.g. a recorder's writer, stay as they are), once the
     node is built: start-up (DDS participant, discovery, the node's own set-up) runs under
     the default scheduler, where processes starting side by side on one CPU share it (one
     real-time start of the whole graph had a node make no progress for 60 s when it was set
     before rclpy started). Threads started later inherit it from the thread that starts
     them. A value that cannot be applied is reported on stderr and the node runs without it.
     """
-    prio = os.environ.get(RT_PRIO_ENV, "").strip()
-    if prio:
+    for env, dds_only in ((RT_PRIO_ENV, False), (RT_PRIO_DDS_ENV, True)):
+        prio = os.environ.get(env, "").strip()
+        if not prio:
+            continue
         try:
             param = os.sched_param(int(prio))
             for tid in _threads():
-                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+                if not dds_only or _thread_name(tid).startswith("dds."):
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, param)
         except (ValueError, OSError, AttributeError) as exc:  # EPERM: no CAP_SYS_NICE, RTPRIO
-            print(f"{label}: {RT_PRIO_ENV}={prio!r} (SCHED_FIFO) not applied: {exc}",
+            print(f"{label}: {env}={prio!r} (SCHED_FIFO) not applied: {exc}",
                   file=sys.stderr, flush=True)
 
 

@@ -36,6 +36,7 @@ from typing import IO, Any
 
 __all__ = [
     "CPUS_ENV",
+    "RT_PRIO_DDS_ENV",
     "RT_PRIO_ENV",
     "CPU_LATENCY_DEVICE",
     "CpuLatencyRequest",
@@ -140,6 +141,12 @@ def loop_cpu_plan(names: Sequence[str], cpus: Iterable[int] | None = None) -> di
 #: (:func:`bsr_ros.node_main.run` applies it once the node is built).
 RT_PRIO_ENV = "BSR_RT_PRIO"
 
+#: Environment variable: the SCHED_FIFO priority (1-99) of the DDS threads of an observer's
+#: node process (Fast DDS's ``dds.*`` threads), which take its messages off the transport as
+#: they come, while its own work (a recorder's writing) stays on the default scheduler
+#: (:func:`bsr_ros.node_main.run` applies it once the node is built).
+RT_PRIO_DDS_ENV = "BSR_RT_PRIO_DDS"
+
 #: Environment variable: the lowest priority of :func:`loop_rt_plan` (default
 #: :data:`RT_PRIO_BASE`), or ``off`` for no real-time scheduling.
 RT_PRIO_BASE_ENV = "BSR_RT_PRIORITY"
@@ -156,13 +163,19 @@ def loop_rt_plan(names: Sequence[str]) -> dict[str, str]:
     loop node runs as soon as its message arrives and keeps the CPU until it waits again;
     the later stages of the loop rank higher, so the sample in flight is finished before
     the leftover work of an earlier stage (publishing to observers, preparing the next
-    frame) runs. In real time the nodes wait for messages most of each cycle, so the rest of
-    the machine still gets the CPUs; the kernel's real-time throttling
-    (``sched_rt_runtime_us``, 95 % by default) keeps a node stuck in a loop from taking all
-    of one. Measured here (2-core x86_64, 20 Hz): p99 7.0-9.6 ms against 8.4-13.3 ms
-    without (six alternating 60 s runs each). For real time only: in lockstep the loop runs
-    flat out (12.1-13.0x against 7.9-11.4x in four alternating runs), and an observer on
-    the default scheduler then fell behind and lost messages.
+    frame) runs. The nodes wait for messages much of each cycle (in real time most of it; in
+    lockstep while the other stages run), so the rest of the machine still gets the CPUs;
+    the kernel's real-time throttling (``sched_rt_runtime_us``, 95 % by default) keeps a
+    node stuck in a loop from taking all of one. Measured here (2-core x86_64, 20 Hz): p99
+    7.0-9.6 ms against 8.4-13.3 ms without (six alternating 60 s runs each). The launcher
+    uses it in real time, and in lockstep only on request (``BSR_LOCKSTEP_FIFO=1``): there
+    the loop runs flat out (11.3-11.5x against 6.2-6.6x, two alternating pairs with the
+    machine busy with other work) and takes the CPUs from every time-shared process beside
+    it, a test client timing the run included. Observers (the launcher's monitor, a
+    recorder) keep the default scheduler for their own work but run their DDS threads one
+    priority above the loop (:data:`RT_PRIO_DDS_ENV`), so their deep histories take every
+    message as it comes: an observer entirely on the default scheduler fell behind a loop
+    under SCHED_FIFO and lost messages.
 
     The base priority is :data:`RT_PRIO_BASE_ENV` (default :data:`RT_PRIO_BASE`; ``off``
     gives an empty plan: every node under the default scheduler).

@@ -90,6 +90,10 @@ __all__ = [
 
 #: Module to run as the recorder node (``python -m bsr_ros.recorder --ros-args ...``).
 RECORDER_MODULE = "bsr_ros.recorder"
+#: SCHED_FIFO priority of the recorder's DDS threads unless ``BSR_RT_PRIO_DDS`` says
+#: otherwise: above the launcher's loop plan (:func:`bsr_ros.procs.loop_rt_plan`, 10-13 by
+#: default)
+RECORDER_DDS_PRIO = 90
 NODE_NAME = "recorder"
 #: Name of the MCAP metadata record with the run's description.
 METADATA_NAME = "bsr_run"
@@ -1015,7 +1019,14 @@ def node_class() -> type:
 def main(args: list[str] | None = None) -> None:
     """Console entry point: ``python -m bsr_ros.recorder --ros-args -p record.path:=DIR``."""
     from .node_main import run
+    from .procs import RT_PRIO_DDS_ENV
 
+    # a recorder must lose nothing, also beside a loop under SCHED_FIFO (the launcher's real
+    # time, and lockstep with BSR_LOCKSTEP_FIFO=1), which starved a recorder's DDS threads on
+    # the default scheduler (it lost thruster commands): they take each message off the
+    # transport as it comes, above the loop; its writing stays on the default scheduler.
+    # Where SCHED_FIFO is not permitted the log says so and it runs as before.
+    os.environ.setdefault(RT_PRIO_DDS_ENV, str(RECORDER_DDS_PRIO))
     cls = node_class()
     run(cls, args)
 
