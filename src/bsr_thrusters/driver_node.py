@@ -171,7 +171,9 @@ class DriverNode(Node):
             self._link = _serial_link.SerialLink(_serial_link.SerialSettings.from_flat(values))
             self._link.start()
 
-        self._pub_cmd = self.create_publisher(JointState, "thrusters/command", command_qos())
+        # a deep history, as cmd/wrench's: an observer's reader that falls behind a lockstep
+        # loop for a moment still gets every command re-sent (with 5 a recorder lost some)
+        self._pub_cmd = self.create_publisher(JointState, "thrusters/command", command_qos(50))
         self._pub_pwm = self.create_publisher(UInt16MultiArray, "thrusters/pwm", command_qos())
         self._pub_applied = self.create_publisher(WrenchStamped, "thrusters/wrench_applied",
                                                   command_qos())
