@@ -1,7 +1,9 @@
 """Benchmark: the full graph (five node processes over DDS) on the pool square.
 
 1. Lockstep (sim time): simulated seconds per wall second of the stepping phase, the median of
-   --lockstep-runs identical runs (their speed varies by about 15 % from run to run here).
+   --lockstep-runs identical runs (their speed varies by about 15 % from run to run here);
+   the same with the loop under SCHED_FIFO (``BSR_LOCKSTEP_FIFO=1``), each such run right
+   after a default one (the machine's speed drifts).
 2. Real time at 20 Hz: latency from a measurement's stamp (camera image, IMU and ground truth
    share it) to the receipt of the thruster command carrying that stamp (its reception by the
    DDS reader of the launcher's monitor, whose DDS threads run one real-time priority above
@@ -28,8 +30,11 @@ import sys
 from bsr_ros.procs import DomainLease
 
 
-def _launch(domain: int, *args: str) -> dict:
+def _launch(domain: int, *args: str, fifo: bool = False) -> dict:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    env.pop("BSR_LOCKSTEP_FIFO", None)
+    if fifo:
+        env["BSR_LOCKSTEP_FIFO"] = "1"
     res = subprocess.run([sys.executable, "-m", "bsr_ros.launcher", "sim", "--json", *args],
                          env=env, capture_output=True, text=True, timeout=900)
     if res.returncode != 0:
@@ -44,21 +49,27 @@ def main() -> None:
                     help="lockstep runs (identical; their speed varies run to run) [default 5]")
     args = ap.parse_args()
     with DomainLease() as domain:
-        locks = [_launch(domain, "--trajectory", "pool_square", "--speed", "0.2")
-                 for _ in range(max(1, args.lockstep_runs))]
+        locks, fifos = [], []
+        for _ in range(max(1, args.lockstep_runs)):
+            locks.append(_launch(domain, "--trajectory", "pool_square", "--speed", "0.2"))
+            fifos.append(_launch(domain, "--trajectory", "pool_square", "--speed", "0.2",
+                                 fifo=True))
         # the pool square at 0.1 m/s lasts 80 s; --duration cuts it
         rt = _launch(domain, "--trajectory", "pool_square", "--speed", "0.1", "--realtime",
                      "--duration", str(args.duration))
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}")
     print(f"{'run':<34}{'value':>12}  notes")
-    speeds = sorted(r["timing"]["sim_per_wall"] for r in locks)
     lock = locks[0]
-    same = all(r["mse"] == lock["mse"] for r in locks)
-    print(f"{'lockstep sim s per wall s, median':<34}{speeds[len(speeds) // 2]:>12.2f}  "
-          f"pool square 0.2 m/s, {lock['duration_s']:.0f} s, {len(locks)} runs "
-          f"({', '.join(f'{v:.2f}' for v in speeds)}), MSE {[round(v, 4) for v in lock['mse']]}"
-          f"{' in every run' if same else ' (runs differ!)'}")
+    for label, runs in (("lockstep sim s per wall s, median", locks),
+                        ("  the same, loop under SCHED_FIFO", fifos)):
+        speeds = sorted(r["timing"]["sim_per_wall"] for r in runs)
+        same = all(r["mse"] == lock["mse"] for r in runs)
+        print(f"{label:<34}{speeds[len(speeds) // 2]:>12.2f}  "
+              f"pool square 0.2 m/s, {lock['duration_s']:.0f} s, {len(runs)} runs "
+              f"({', '.join(f'{v:.2f}' for v in speeds)}), MSE "
+              f"{[round(v, 4) for v in lock['mse']]}"
+              f"{' in every run' if same else ' (runs differ!)'}")
     t = rt["timing"]
     st = t.get("steady") or {}
     for label, part in (("whole run", t), (f"steady, from {st.get('after_s', 0):.0f} s", st)):
