@@ -139,11 +139,23 @@ def test_backstepping_unclipped_exceeds_limits_clipped_does_not():
     assert np.all(np.abs(run.tau) <= np.array(p.tau_max) + 1e-12)
 
 
-def test_fused_condensing_equals_matrix_exponentials_and_a_plain_recursion():
-    """The MPC's loop-free condensing against scipy's expm and the textbook recursion."""
+def _zoh_by_block_expm(x, p):  # noqa: ANN001, ANN202
+    """Exact ZOH of the model linearized at ``x`` by one block matrix exponential:
+    ``(Ad, Bd, G)`` with ``G = int_0^T e^{A s} ds`` (the reference for the MPC's closed form)."""
     import scipy.linalg
 
     from bsr_model.linearization import continuous_jacobians
+
+    A, B = continuous_jacobians(x, p)
+    Mx = np.zeros((10, 10))
+    Mx[:5, :5], Mx[:5, 5:] = A, np.eye(5)
+    E = scipy.linalg.expm(Mx * p.T)
+    return E[:5, :5], E[:5, 5:] @ B, E[:5, 5:]
+
+
+def test_fused_condensing_equals_matrix_exponentials_and_a_plain_recursion():
+    """The MPC's loop-free condensing against scipy's expm and the textbook recursion."""
+
     from bsr_mpc.mpc import _zoh_condense
 
     p = ModelParams()
@@ -161,15 +173,7 @@ def test_fused_condensing_equals_matrix_exponentials_and_a_plain_recursion():
     mu[:, 0::2], mr[:, 1::2] = mask, mask
     TW, nxt = _zoh_condense(lin, tau_nom, off, dx0, (mu, mr), p, with_next=True)
     # reference: block matrix exponentials and the plain recursion x+ = A x + B tau + defect
-    Ads, Bds, Gs = [], [], []
-    for k in range(N):
-        A, B = continuous_jacobians(lin[k], p)
-        Mx = np.zeros((10, 10))
-        Mx[:5, :5], Mx[:5, 5:] = A, np.eye(5)
-        E = scipy.linalg.expm(Mx * p.T)
-        Ads.append(E[:5, :5])
-        Gs.append(E[:5, 5:])
-        Bds.append(E[:5, 5:] @ B)
+    Ads, Bds, Gs = zip(*(_zoh_by_block_expm(xk, p) for xk in lin), strict=True)
     from bsr_model.dynamics import f
 
     nxt_ref = np.array([lin[k] + Gs[k] @ f(lin[k], tau_nom[k], p) for k in range(N)])
@@ -189,10 +193,8 @@ def _dense_reference_qp(ctrl, t, x, tr, plan, tau_prev, pred_prev):
     """The improved MPC's QP (shooting nominal, ZOH, walls) written out densely from the
     documented formulation: block matrix exponentials, the plain condensing recursion, dense
     cost and constraint matrices."""
-    import scipy.linalg
 
     from bsr_model.dynamics import f
-    from bsr_model.linearization import continuous_jacobians
     from bsr_mpc.base import wrap_angle
 
     p, s, N, M = ctrl.p, ctrl.s, ctrl.N, ctrl.M
@@ -207,13 +209,10 @@ def _dense_reference_qp(ctrl, t, x, tr, plan, tau_prev, pred_prev):
     xbar[1:N, 2] += 2 * np.pi * np.round((x[2] - pred_prev[0, 2]) / (2 * np.pi))
     Ad, Bd, nxt = [], [], []
     for k in range(N):
-        A, B = continuous_jacobians(xbar[k], p)
-        Mx = np.zeros((10, 10))
-        Mx[:5, :5], Mx[:5, 5:] = A, np.eye(5)
-        E = scipy.linalg.expm(Mx * p.T)
-        Ad.append(E[:5, :5])
-        Bd.append(E[:5, 5:] @ B)
-        nxt.append(xbar[k] + E[:5, 5:] @ f(xbar[k], tau_nom[k], p))
+        A_k, B_k, G_k = _zoh_by_block_expm(xbar[k], p)
+        Ad.append(A_k)
+        Bd.append(B_k)
+        nxt.append(xbar[k] + G_k @ f(xbar[k], tau_nom[k], p))
     xbar[N] = nxt[-1]
     # tau_k = tau_prev + sum_{j <= min(k, Nc-1)} D dz_j; x_{k+1} = xbar_{k+1} + dx_{k+1}
     dvec = np.tile(np.array(p.dtau_max), M)
