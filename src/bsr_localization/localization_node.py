@@ -316,9 +316,7 @@ class LocalizationNode(Node):
         try:
             view = imu_from_cdr(raw)
         except ValueError as exc:
-            self.counts["imu_bad"] += 1
-            self._last_problem = f"IMU reading rejected: {exc}"
-            self.get_logger().warning(self._last_problem, throttle_duration_sec=5.0)
+            self._reject("imu_bad", f"IMU reading rejected: {exc}")
             return
         self._on_imu(view)
 
@@ -410,11 +408,15 @@ class LocalizationNode(Node):
             view = image_from_cdr(raw)
             check_stamp_ns(view.stamp_ns)  # the odometry will carry it
         except ValueError as exc:
-            self.counts["bad_images"] += 1
-            self._last_problem = f"image rejected: {exc}"
-            self.get_logger().warning(self._last_problem, throttle_duration_sec=5.0)
+            self._reject("bad_images", f"image rejected: {exc}")
             return
         self._on_image(view)
+
+    def _reject(self, counter: str, problem: str) -> None:
+        """Count an input that cannot be used and say why (log, throttled; diagnostics)."""
+        self.counts[counter] += 1
+        self._last_problem = problem
+        self.get_logger().warning(problem, throttle_duration_sec=5.0)
 
     def _on_image(self, msg: ImageView) -> None:
         if self._pending is not None:  # a newer frame: do not hold the older one any longer
@@ -505,9 +507,7 @@ class LocalizationNode(Node):
             img = image_to_array(msg)
             return fix_from_image(img, self.camera, self.detection, self.marker, roi=window)
         except ValueError as exc:
-            self.counts["bad_images"] += 1
-            self._last_problem = f"image rejected: {exc}"
-            self.get_logger().warning(self._last_problem, throttle_duration_sec=5.0)
+            self._reject("bad_images", f"image rejected: {exc}")
             return None
 
     # ------------------------------------------------------------------ output
