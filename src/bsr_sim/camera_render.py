@@ -165,6 +165,7 @@ class TopDownRenderer:
         h, w = camera.height, camera.width
         s = self.settings
         raw = np.full((h, w), s.deck_level, np.uint8)
+        self._lim = 8.0 * max(camera.width, camera.height)  # vertex clip bound [px]
         project = camera.project
         self._fill(raw, project(_rectangle(0.0, 0.0, POOL_LENGTH_M, POOL_WIDTH_M, POOL_DEPTH_M)),
                    s.wall_level)
@@ -224,7 +225,6 @@ class TopDownRenderer:
                             if level is not None)
         self._origin = np.zeros((2, 1))
         self._outer = self._spans[0] if s.robot_radius_m >= m.radius_m else self._spans[1]
-        self._lim = 8.0 * max(camera.width, camera.height)  # vertex clip [px] (as _fill)
 
     # ------------------------------------------------------------------ drawing
     def _fill(self, img: NDArray, px: NDArray, level: int,
@@ -234,7 +234,7 @@ class TopDownRenderer:
         px = px[np.all(np.isfinite(px), axis=1)]
         if px.shape[0] < 3:
             return
-        lim = 8.0 * max(self.camera.width, self.camera.height)
+        lim = self._lim
         px = np.clip(px - np.asarray(offset, float), -lim, lim)
         pts = np.rint(px * (1 << _SHIFT)).astype(np.int32)
         cv2.fillPoly(img, [pts.reshape(-1, 1, 2)], int(level), cv2.LINE_AA, _SHIFT)
