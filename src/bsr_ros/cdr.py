@@ -338,7 +338,7 @@ def joint_state_from_cdr(raw: bytes) -> tuple[int, list[str], list[float]]:
     effort_at = rd.o
     effort = list(rd.doubles(n))
     if type(raw) is bytes:
-            _js_layout = _JointStateLayout(len(raw), raw[:4], raw[12:effort_at], tuple(names),
+        _js_layout = _JointStateLayout(len(raw), raw[:4], raw[12:effort_at], tuple(names),
                                        struct.Struct(rd.e + "iI"),
                                        struct.Struct(f"{rd.e}{n}d"), effort_at)
     return stamp, names, effort
