@@ -405,3 +405,99 @@ def test_spin_once_counts_what_it_served_so_queues_can_be_drained(ros_domain) ->
         spinner.destroy()
     finally:
         context.try_shutdown()
+
+
+def _sim_time_pair(cold_period_s: float) -> tuple:  # noqa: ANN001
+    """A use_sim_time node on a LeanSpinner (no thread: the test spins it) and a peer that
+    publishes /clock and 'lean_in'."""
+    from rclpy.parameter import Parameter
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("lean_sim_time", context=context,
+                             parameter_overrides=[Parameter("use_sim_time", value=True)])
+    peer = rclpy.create_node("lean_sim_time_peer", context=context)
+    spinner = LeanSpinner(node, sigint=False, cold_period_s=cold_period_s)
+    return context, node, peer, spinner
+
+
+def _clock_msg(seconds: int):  # noqa: ANN202
+    from rosgraph_msgs.msg import Clock as ClockMsg
+
+    msg = ClockMsg()
+    msg.clock.sec = seconds
+    return msg
+
+
+def _matched(spinner: LeanSpinner, *pubs) -> None:  # noqa: ANN002
+    deadline = time.monotonic() + 10.0
+    spinner.spin_once(0.0)  # the first, full wait reads the node's entities
+    while any(p.get_subscription_count() < 1 for p in pubs):
+        assert time.monotonic() < deadline, "the subscriptions were not matched in 10 s"
+        spinner.spin_once(0.02)
+
+
+def test_clock_alone_does_not_wake_a_node_whose_timers_are_steady(ros_domain) -> None:  # noqa: ANN001
+    """/clock is taken at the next wake-up, before the callbacks: a callback reads the time
+    of the /clock published before its message, and /clock alone does not end a wait."""
+    from rosgraph_msgs.msg import Clock as ClockMsg
+
+    context, node, peer, spinner = _sim_time_pair(cold_period_s=60.0)  # every wait hot
+    try:
+        seen: list[int] = []
+        steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
+        node.create_timer(30.0, lambda: None, clock=steady)
+        node.create_subscription(
+            Int32, "lean_in", lambda m: seen.append(node.get_clock().now().nanoseconds), QOS)
+        pub_clock = peer.create_publisher(ClockMsg, "/clock", QOS)
+        pub_in = peer.create_publisher(Int32, "lean_in", QOS)
+        _matched(spinner, pub_clock, pub_in)
+        assert [s.topic_name for s in spinner.lazy_subscriptions] == ["/clock"]
+
+        pub_clock.publish(_clock_msg(5))
+        time.sleep(0.2)  # delivered by now (same host)
+        t0 = time.monotonic()
+        served = spinner.spin_once(0.5)
+        waited = time.monotonic() - t0
+        assert waited >= 0.45, f"/clock alone ended the wait after {waited:.3f} s"
+        assert served == 1  # the /clock, taken after the wait
+        assert node.get_clock().now().nanoseconds == 5_000_000_000
+
+        for sec in (6, 7):  # two before the message: the newest counts
+            pub_clock.publish(_clock_msg(sec))
+        time.sleep(0.2)
+        pub_in.publish(Int32(data=1))
+        deadline = time.monotonic() + 10.0
+        while not seen:
+            assert time.monotonic() < deadline, "the message did not arrive in 10 s"
+            spinner.spin_once(1.0)
+        assert seen == [7_000_000_000]
+        spinner.destroy()
+    finally:
+        context.try_shutdown()
+
+
+def test_a_timer_on_sim_time_keeps_clock_in_the_wait(ros_domain) -> None:  # noqa: ANN001
+    """With a timer on the ROS clock, /clock wakes the node and sim time fires the timer."""
+    from rosgraph_msgs.msg import Clock as ClockMsg
+
+    context, node, peer, spinner = _sim_time_pair(cold_period_s=60.0)
+    try:
+        fired: list[int] = []
+        node.create_timer(1.0, lambda: fired.append(node.get_clock().now().nanoseconds))
+        pub_clock = peer.create_publisher(ClockMsg, "/clock", QOS)
+        _matched(spinner, pub_clock)
+        assert spinner.lazy_subscriptions == ()
+        deadline = time.monotonic() + 10.0
+        sec = 1
+        while not fired:  # sim time runs at ~20x: the timer fires within a few wake-ups
+            assert time.monotonic() < deadline, "the sim-time timer did not fire in 10 s"
+            pub_clock.publish(_clock_msg(sec))
+            sec += 1
+            t0 = time.monotonic()
+            spinner.spin_once(2.0)
+            assert time.monotonic() - t0 < 1.5, "/clock did not wake the node"
+        assert fired[0] >= 1_000_000_000
+        spinner.destroy()
+    finally:
+        context.try_shutdown()
