@@ -32,6 +32,7 @@ from typing import Any
 from bsr_model.config import ConfigError
 
 from .procs import CPUS_ENV, EXIT_CONFIG, EXIT_FAILURE, RT_PRIO_DDS_ENV, RT_PRIO_ENV, ready_line
+from .qos import apply_dds_profile
 from .spin import spin
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILURE", "NodeExit", "run"]
@@ -134,6 +135,7 @@ def run(node_factory: Callable[[], Any], args: Sequence[str] | None = None, *,
 
     label = _label(node_factory, name)
     _apply_cpus(label)
+    apply_dds_profile()
     try:
         rclpy.init(args=args)
     except Exception as exc:  # rcl refuses the command line or a params file
