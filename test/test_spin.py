@@ -501,3 +501,31 @@ def test_a_timer_on_sim_time_keeps_clock_in_the_wait(ros_domain) -> None:  # noq
         spinner.destroy()
     finally:
         context.try_shutdown()
+
+
+def test_a_clock_subscription_of_the_node_itself_gets_every_message(ros_domain) -> None:  # noqa: ANN001
+    """Only the time source's /clock subscription is taken lazily: one of the node's own on
+    /clock (a recorder's, with a message-info callback) wakes the node for each message."""
+    from rclpy.time_source import TimeSource
+    from rosgraph_msgs.msg import Clock as ClockMsg
+
+    context, node, peer, spinner = _sim_time_pair(cold_period_s=60.0)
+    try:
+        own: list[int] = []
+        node.create_subscription(ClockMsg, "/clock", lambda m, info: own.append(m.clock.sec),
+                                 QOS)
+        pub_clock = peer.create_publisher(ClockMsg, "/clock", QOS)
+        _matched(spinner, pub_clock)
+        lazy = spinner.lazy_subscriptions
+        assert len(lazy) == 1 and isinstance(lazy[0].callback.__self__, TimeSource)
+        for sec in (5, 6, 7):
+            pub_clock.publish(_clock_msg(sec))
+        deadline = time.monotonic() + 10.0
+        while len(own) < 3:
+            assert time.monotonic() < deadline, f"only {own} arrived in 10 s"
+            spinner.spin_once(1.0)
+        assert own == [5, 6, 7]  # every one, in order
+        assert node.get_clock().now().nanoseconds == 7_000_000_000
+        spinner.destroy()
+    finally:
+        context.try_shutdown()

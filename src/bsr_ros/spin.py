@@ -109,13 +109,14 @@ class LeanSpinner:
     -----
     The hot entities are the subscriptions, timers, guard conditions and clients, not the
     services (the parameter services) and QoS event handlers, which are then served within
-    ``cold_period_s``. ``/clock`` is not hot either while no timer of the node runs on its ROS
-    clock (sim time): every node then woke up twice a lockstep step, once for ``/clock`` and
-    once for its input. Instead, each wake-up first takes the latest ``/clock`` that has
-    arrived and hands it to the node's time source, before any other callback, so a callback
-    reads the same time as before; a node with nothing else to do takes it within
-    ``cold_period_s``. A timer on the ROS clock keeps ``/clock`` hot, so sim time still fires
-    it on time.
+    ``cold_period_s``. The time source's ``/clock`` subscription is not hot either while no
+    timer of the node runs on its ROS clock (sim time): every node then woke up twice a
+    lockstep step, once for ``/clock`` and once for its input. Instead, each wake-up first
+    takes the latest ``/clock`` that has arrived and hands it to the time source, before any
+    other callback, so a callback reads the same time as before; a node with nothing else to
+    do takes it within ``cold_period_s``. A timer on the ROS clock keeps ``/clock`` hot, so
+    sim time still fires it on time; a subscription of the node's own on ``/clock`` (a
+    recorder's) stays hot and gets every message.
 
     The node's entities are read again at each full wait, and at once when the wait set meets
     a destroyed one: an entity that a callback creates is served from the next full wait, at
@@ -127,6 +128,7 @@ class LeanSpinner:
         from rclpy.event_handler import EventHandler
         from rclpy.exceptions import InvalidHandle
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.time_source import TimeSource
 
         if not cold_period_s > 0.0:
             raise ValueError(f"cold_period_s must be > 0 s, got {cold_period_s!r}")
@@ -136,6 +138,7 @@ class LeanSpinner:
         # what adding a destroyed entity's handle raises (its pointer is null by then)
         self._destroyed = (InvalidHandle, _rclpy.RCLError)
         self._ros_time = ClockType.ROS_TIME
+        self._time_source = TimeSource
         self._rclpy = _rclpy
         self.node = node
         self.context = node.context
@@ -189,8 +192,11 @@ class LeanSpinner:
         self._key = key
         on_ros_clock = any(getattr(t.clock, "clock_type", None) == self._ros_time
                            for t in timers)
+        # only the time source's own /clock subscription: another one (a recorder's) is the
+        # node's business and gets every message
         self._lazy = () if on_ros_clock else tuple(
-            s for s in subs if s.topic_name == "/clock")
+            s for s in subs if s.topic_name == "/clock"
+            and isinstance(getattr(s.callback, "__self__", None), self._time_source))
         hot_subs = tuple(s for s in subs if all(s is not x for x in self._lazy))
         hot_waitables = tuple(w for w in waitables if not isinstance(w, self._event_handler))
         self._full = _Plan(subs, timers, services, clients, guards, waitables, extra)
