@@ -305,9 +305,10 @@ class SimNode(Node):
             self._observers_at_t0 = self._pub_gt.get_subscription_count()
         self._pub_gt.publish(odometry_cdr(stamp_ns, self.sim.state))  # serialized
         if self._pub_clock is not None:
-            # /clock last: each of its subscribers (every node) wakes up for it, which would
-            # otherwise hold up the image; the nodes act on the measurements' stamps, and
-            # their watchdogs run on the steady clock (DESIGN.md, Time)
+            # /clock last: a node spun by rclpy's executor wakes up for it, which would
+            # otherwise hold up the image (the lean spin takes it at the node's next wake-up);
+            # the nodes act on the measurements' stamps, and their watchdogs run on the
+            # steady clock (DESIGN.md, Time)
             self._pub_clock.publish(restamp_cdr(self._clock_cdr, stamp_ns))
         if self._camera_on and self._lockstep:
             # the next frame's pose-free part now, while the loop computes the command (in
