@@ -247,6 +247,15 @@ def test_serial_backend_drives_the_emulated_mcu_and_keeps_it_fed(ros_domain, nod
         with RosTestClient(ros_domain, procs=node_procs) as client:
             pub = client.publisher("cmd/wrench", WrenchStamped)
             client.wait_for_subscribers(pub)
+            # a first wrench before the measurement: the first delivery between two new DDS
+            # endpoints may stall both processes for ~0.3 s (docs/deployment.md, Late
+            # joiners), which is not the driver's keeping the MCU fed; one clean-clone run
+            # had that first wrench delivered after 0.294 s and a firmware-watchdog trip
+            warm = (0.5 / 4,) * 4
+            pub.publish(_wrench(0, 0.5, 0.0))
+            assert emu.wait_for(lambda e: e.pulses_us == tuple(round(_expected_pulse(t))
+                                                                for t in warm),
+                                timeout=10), emu.pulses_us
             try:
                 # a firmware-watchdog trip while this machine stalled as a whole (its own
                 # threads, the emulator's among them, not running) is repeated, at most twice
@@ -266,7 +275,8 @@ def test_serial_backend_drives_the_emulated_mcu_and_keeps_it_fed(ros_domain, nod
                     delivered = t_had - t_sent
                     client.spin_for(0.3)
                     t_end = time.monotonic()
-                    frames = [t for t, _ in list(emu.accepted)[n0:]]
+                    # from the last frame before the publish on
+                    frames = [t for t, _ in list(emu.accepted)[max(n0 - 1, 0):]]
                     gap = max((b - a for a, b in zip(frames[:-1], frames[1:], strict=True)),
                               default=0.0)
                     trips = emu.watchdog_trips - trips0
