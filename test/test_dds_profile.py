@@ -12,8 +12,11 @@ import sys
 from pathlib import Path
 
 import pytest
+import rosproc
 
 from bsr_ros.qos import DDS_PROFILE, DDS_PROFILE_ENV, apply_dds_profile
+
+ros_domain = rosproc.ros_domain  # fixture
 
 
 def test_profile_is_set_only_where_nobody_chose() -> None:
@@ -56,7 +59,6 @@ def _round_trip(profile: Path, ros_domain: dict[str, str]) -> subprocess.Complet
 
 def test_fast_dds_takes_the_profile_without_complaint(ros_domain, tmp_path) -> None:  # noqa: ANN001
     pytest.importorskip("rclpy")
-    import rosproc  # noqa: F401 - the ros_domain fixture's module
 
     done = _round_trip(DDS_PROFILE, ros_domain)
     out = done.stdout + done.stderr  # Fast DDS logs its errors on stdout
@@ -68,8 +70,3 @@ def test_fast_dds_takes_the_profile_without_complaint(ros_domain, tmp_path) -> N
     broken.write_text(DDS_PROFILE.read_text().replace("</nanosec>", "</nanosecs>"))
     done = _round_trip(broken, ros_domain)
     assert "XMLPARSER" in done.stdout + done.stderr, done.stdout + done.stderr
-
-
-import rosproc  # noqa: E402
-
-ros_domain = rosproc.ros_domain  # fixture

@@ -549,14 +549,14 @@ def launch_sim(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"bsr-launch: {exc}", file=sys.stderr)
         return 2
-    observer_dds_prio = str(max(int(v) for v in prios.values()) + 1) if prios else None
+    observer_dds_prio = max(int(v) for v in prios.values()) + 1 if prios else None
 
     def node_env(name: str) -> dict[str, str]:
         extra = {CPUS_ENV: pins[name]} if name in pins else {}
         if name in prios:
             extra[RT_PRIO_ENV] = prios[name]
         if name == "recorder" and observer_dds_prio is not None:
-            extra[RT_PRIO_DDS_ENV] = observer_dds_prio
+            extra[RT_PRIO_DDS_ENV] = str(observer_dds_prio)
         return dict(env, **extra) if extra else env
 
     log_dir = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="bsr-launch-"))
@@ -576,7 +576,7 @@ def launch_sim(args: argparse.Namespace) -> int:
     # loop), its own thread on the default scheduler, in lockstep niced and taking batches
     mon = _Monitor(command_timing=args.realtime, nice=0 if args.realtime else MONITOR_NICE,
                    batch_s=0.0 if args.realtime else MONITOR_BATCH_S,
-                   dds_rt_prio=int(observer_dds_prio) if observer_dds_prio else None)
+                   dds_rt_prio=observer_dds_prio)
     if mon.dds_rt_note:
         print(f"bsr-launch: monitor: {mon.dds_rt_note}", file=sys.stderr)
     group = ProcessGroup(log_dir, env=env)

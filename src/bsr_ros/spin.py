@@ -50,17 +50,15 @@ def _run(callback: Any, *args: Any) -> Any:
 class _Plan:
     """What one kind of wait adds to the wait set and serves: entities and their handles."""
 
-    __slots__ = ("clients", "guard_handles", "guards", "services", "subs", "timers",
-                 "waitables", "_adds", "_by_ptr")
+    __slots__ = ("waitables", "_adds", "_by_ptr")
 
     def __init__(self, subs: tuple, timers: tuple, services: tuple, clients: tuple,
                  guards: tuple, waitables: tuple, extra_guard_handles: tuple) -> None:
-        self.subs, self.timers, self.services = subs, timers, services
-        self.clients, self.guards, self.waitables = clients, guards, waitables
-        self.guard_handles = tuple(g.handle for g in guards) + extra_guard_handles
+        self.waitables = waitables
         # (wait-set method name, handles) in the order the wait set takes them
         self._adds = (("add_subscription", tuple(e.handle for e in subs)),
-                      ("add_guard_condition", self.guard_handles),
+                      ("add_guard_condition",
+                       tuple(g.handle for g in guards) + extra_guard_handles),
                       ("add_timer", tuple(e.handle for e in timers)),
                       ("add_client", tuple(e.handle for e in clients)),
                       ("add_service", tuple(e.handle for e in services)))
@@ -230,13 +228,14 @@ class LeanSpinner:
         else:  # only the hot entities, and not past the next full wait
             left = self._cold_due - now
             timeout_sec = left if timeout_sec is None else min(timeout_sec, left)
-        ws = self._ws
+        plan = self._full if full else self._hot
         try:
-            (self._full if full else self._hot).fill(ws)
+            plan.fill(self._ws)
         except self._destroyed:  # a callback destroyed an entity: read them again
             self._refresh()
-            (self._full if full else self._hot).fill(ws := self._ws)
-        plan = self._full if full else self._hot
+            plan = self._full if full else self._hot
+            plan.fill(self._ws)
+        ws = self._ws
         ws.wait(-1 if timeout_sec is None else max(int(timeout_sec * _NS_PER_S), 0))
         if not self.context.ok():
             raise ExternalShutdownException()
