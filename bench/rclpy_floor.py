@@ -7,11 +7,16 @@ each relay republishes it to the next, and process 0 sends the next one as soon 
 one is back (as the lockstep simulator does). Optionally the first hop carries a payload of the
 camera image's size (740 x 500 mono8).
 
+Two ways of spinning: ``--spinner lean`` (the default) is how the suite's nodes run, a
+:class:`bsr_ros.spin.LeanSpinner` on serialized messages (no message objects, no conversion);
+``--spinner executor`` is plain ``rclpy.spin_once`` on message objects, as a node written
+without those measures would run.
+
 It prints rounds per second, the per-hop latency, and the lockstep speed-up the ring alone
 would allow at the controller's 50 ms step: an upper bound for ``bench/graph.py``, whose nodes
 also render, detect, filter, solve the MPC and allocate.
 
-Usage: python bench/rclpy_floor.py [--hops 5] [--rounds 600] [--image]
+Usage: python bench/rclpy_floor.py [--hops 5] [--rounds 600] [--image] [--spinner lean|executor]
 """
 
 from __future__ import annotations
@@ -38,32 +43,58 @@ def _qos():  # noqa: ANN202 - rclpy type, imported lazily
     return QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
 
 
-def _relay(i: int, hops: int, image: bool, seconds: float) -> None:
+class _Spin:
+    """``spin_once(node, timeout)`` of the chosen kind, for one node."""
+
+    def __init__(self, node, lean: bool) -> None:  # noqa: ANN001 - rclpy type
+        import rclpy
+
+        from bsr_ros.spin import LeanSpinner
+
+        self._spinner = LeanSpinner(node) if lean else None
+        self._node = node
+        self._rclpy = rclpy
+
+    def __call__(self, timeout_sec: float) -> None:
+        if self._spinner is not None:
+            self._spinner.spin_once(timeout_sec)
+        else:
+            self._rclpy.spin_once(self._node, timeout_sec=timeout_sec)
+
+
+def _relay(i: int, hops: int, image: bool, seconds: float, lean: bool) -> None:
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Image
 
     rclpy.init()
     node = rclpy.create_node(f"relay_{i}")
     pub = node.create_publisher(Image, f"ring_{(i + 1) % hops}", _qos())
+    small = serialize_message(Image())
 
-    def forward(msg: Image) -> None:
-        if i == 1 and image:
-            msg.data = []  # only the first hop carries the payload
+    def forward(msg) -> None:  # noqa: ANN001 - an Image, or its serialized bytes (lean)
+        if i == 1 and image:  # only the first hop carries the payload
+            if lean:
+                msg = small
+            else:
+                msg.data = []
         pub.publish(msg)
 
-    node.create_subscription(Image, f"ring_{i}", forward, _qos())
+    node.create_subscription(Image, f"ring_{i}", forward, _qos(), raw=lean)
+    spin = _Spin(node, lean)
     deadline = time.monotonic() + seconds
     try:
         while time.monotonic() < deadline and rclpy.ok():
-            rclpy.spin_once(node, timeout_sec=0.1)
+            spin(0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         return
     rclpy.try_shutdown()
 
 
-def _origin(hops: int, rounds: int, image: bool, seconds: float) -> np.ndarray:
+def _origin(hops: int, rounds: int, image: bool, seconds: float, lean: bool) -> np.ndarray:
     import rclpy
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Image
 
     rclpy.init()
@@ -71,12 +102,13 @@ def _origin(hops: int, rounds: int, image: bool, seconds: float) -> np.ndarray:
     pub = node.create_publisher(Image, "ring_1" if hops > 1 else "ring_0", _qos())
     back: list[int] = []
     node.create_subscription(Image, "ring_0", lambda m: back.append(time.perf_counter_ns()),
-                             _qos())
+                             _qos(), raw=lean)
+    spin = _Spin(node, lean)
     deadline = time.monotonic() + 30.0
     while pub.get_subscription_count() < 1 or node.count_publishers("ring_0") < 1:
         if time.monotonic() > deadline:
             raise SystemExit("bench/rclpy_floor.py: the ring did not connect within 30 s")
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin(0.05)
     payload = bytes(IMAGE_BYTES) if image else b""
     # the origin's own links are matched, the relays' links to each other may not be yet (a
     # message sent before is lost: volatile QoS): probe until one comes all the way round,
@@ -87,10 +119,10 @@ def _origin(hops: int, rounds: int, image: bool, seconds: float) -> np.ndarray:
             raise SystemExit("bench/rclpy_floor.py: no message came round the ring within 30 s")
         pub.publish(probe)
         for _ in range(4):
-            rclpy.spin_once(node, timeout_sec=0.05)
+            spin(0.05)
     drain = time.monotonic() + 0.5
     while time.monotonic() < drain:
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin(0.05)
     back.clear()
     rtt = []
     end = time.monotonic() + seconds
@@ -99,6 +131,8 @@ def _origin(hops: int, rounds: int, image: bool, seconds: float) -> np.ndarray:
         msg.header.stamp.sec = k
         msg.height, msg.width, msg.step, msg.encoding = 1, len(payload), len(payload), "mono8"
         msg.data = payload
+        if lean:  # serialized before the clock starts, as the nodes publish
+            msg = serialize_message(msg)
         n0 = len(back)
         t0 = time.perf_counter_ns()
         pub.publish(msg)
@@ -106,7 +140,7 @@ def _origin(hops: int, rounds: int, image: bool, seconds: float) -> np.ndarray:
         while len(back) == n0:
             if time.monotonic() > min(lost_at, end):
                 raise SystemExit(f"bench/rclpy_floor.py: round {k} did not come back")
-            rclpy.spin_once(node, timeout_sec=0.01)
+            spin(0.01)
         if k >= 20:  # warm-up rounds
             rtt.append((back[-1] - t0) * 1e-6)
     rclpy.shutdown()
@@ -118,21 +152,24 @@ def main() -> None:
     ap.add_argument("--hops", type=int, default=5, help="processes in the ring (default 5)")
     ap.add_argument("--rounds", type=int, default=600)
     ap.add_argument("--image", action="store_true", help="first hop carries 370 kB")
+    ap.add_argument("--spinner", choices=("lean", "executor"), default="lean",
+                    help="LeanSpinner on serialized messages (the nodes' way, default) or "
+                         "rclpy.spin_once on message objects")
     ap.add_argument("--role", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     seconds = 120.0
     if args.role is not None:
-        _relay(args.role, args.hops, args.image, seconds)
+        _relay(args.role, args.hops, args.image, seconds, args.spinner == "lean")
         return
     with DomainLease() as domain:
         env = dict(ros_env(domain), **single_thread_math_env())
         os.environ.update(env)
-        extra = ["--image"] if args.image else []
+        extra = (["--image"] if args.image else []) + ["--spinner", args.spinner]
         relays = [subprocess.Popen([sys.executable, __file__, "--role", str(i), "--hops",
                                     str(args.hops), *extra], env=env)
                   for i in range(1, args.hops)]
         try:
-            rtt = _origin(args.hops, args.rounds, args.image, seconds)
+            rtt = _origin(args.hops, args.rounds, args.image, seconds, args.spinner == "lean")
         finally:
             for p in relays:
                 p.send_signal(signal.SIGINT)
@@ -144,7 +181,8 @@ def main() -> None:
     per_s = 1e3 / np.mean(rtt)
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; ring of {args.hops} rclpy processes, "
-          f"first hop {'370 kB' if args.image else 'empty'}, {rtt.size} rounds")
+          f"first hop {'370 kB' if args.image else 'empty'}, {rtt.size} rounds, "
+          f"spinner {args.spinner}")
     print(f"{'quantity':<40}{'value':>10}")
     print(f"{'round trip median [ms]':<40}{np.median(rtt):>10.3f}")
     print(f"{'round trip p99 [ms]':<40}{np.percentile(rtt, 99):>10.3f}")
