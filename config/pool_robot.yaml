@@ -304,3 +304,5 @@
       status_timeout_s: 0.5
       # longest a frame write may take before the port is declared failed [s] (default 0.05; range [0.001, 5.0])
       write_timeout_s: 0.05
+      # a held command (sent with a validity deadline) is written again after this long without a frame, disarmed once its deadline passed; below the firmware watchdog (150 ms) [s] (default 0.05; range [0.005, 1.0])
+      repeat_s: 0.05

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -120,6 +121,68 @@ def test_killed_sender_gives_neutral_within_200ms(emulator, tmp_path):
     print(f"\nneutral {age * 1e3:.1f} ms after the last valid frame")
     assert 0.0 < age <= 0.200
     assert emulator.pulses_us == NEUTRAL and emulator.watchdog_trips == 1
+
+
+def test_held_command_is_fed_until_its_deadline_then_disarmed(emulator, tmp_path):
+    """A command sent with ``valid_until`` while the caller then stays silent (as a stalled
+    node thread): the firmware receives it every ``repeat_s`` until the deadline, never trips
+    its watchdog, and outputs neutral from the deadline on (a disarmed copy, fed on)."""
+    repeat = 0.03
+    link = SerialLink(SerialSettings(port=str(tmp_path / "ttyBSR"), repeat_s=repeat))
+    pulses = (1720, 1280, 1600, 1400)
+    with link:
+        assert link.wait_for_state(LinkState.UP, 3.0), link.stats()
+        t_send = time.monotonic()
+        deadline = t_send + 0.40
+        assert link.send(pulses, armed=True, valid_until=deadline)
+        time.sleep(0.80)  # the caller is silent from here on
+        st = link.stats()
+    frames = list(emulator.accepted)
+    armed = [t for t, f in frames if f.armed]
+    disarmed = [t for t, f in frames if not f.armed]
+    assert all(f.pulses_us == pulses for _, f in frames)
+    assert [f.seq for _, f in frames] == list(range(len(frames)))
+    assert armed and disarmed and max(armed) < min(disarmed)
+    # armed frames only before the deadline (and the first at once), disarmed from it on
+    assert armed[0] - t_send < 0.02 and armed[-1] < deadline
+    assert deadline <= disarmed[0] < deadline + 0.03
+    times = np.array([t for t, _ in frames])
+    gaps = np.diff(times)
+    print(f"\n{len(armed)} armed and {len(disarmed)} disarmed frames, longest gap "
+          f"{gaps.max() * 1e3:.1f} ms, disarmed {1e3 * (disarmed[0] - deadline):.1f} ms after "
+          f"the deadline")
+    assert gaps.max() < 0.10  # well inside the firmware's 150 ms watchdog
+    assert len(armed) >= int(0.40 / repeat) - 2
+    assert emulator.watchdog_trips == 0
+    out = [(ev.t, ev.pulses_us) for ev in emulator.events if ev.reason == "command"]
+    assert out[-1][1] == NEUTRAL and deadline <= out[-1][0] < deadline + 0.03
+    assert emulator.pulses_us == NEUTRAL
+    assert st.expired == 1 and st.repeated == len(frames) - 1 and st.frames_sent == len(frames)
+
+
+def test_a_new_send_replaces_the_held_command(emulator, tmp_path):
+    """Each send starts over: a later plain send ends the holding (the firmware watchdog is
+    then the only guard again, as for a sender that dies), and a held deadline that has
+    already passed writes the command disarmed."""
+    link = SerialLink(SerialSettings(port=str(tmp_path / "ttyBSR"), repeat_s=0.02))
+    with link:
+        assert link.wait_for_state(LinkState.UP, 3.0), link.stats()
+        assert link.send((1700,) * 4, armed=True, valid_until=math.inf)
+        time.sleep(0.2)
+        n_held = len(emulator.accepted)
+        assert link.send((1650,) * 4, armed=True)  # plain: written once
+        assert emulator.wait_for(lambda e: e.watchdog_tripped, 1.0)
+        after = [f for _, f in list(emulator.accepted)[n_held:]]
+        assert [f.pulses_us for f in after] == [(1650,) * 4]
+        assert link.send((1800,) * 4, armed=True, valid_until=time.monotonic() - 1.0)
+        assert emulator.wait_for(lambda e: len(e.accepted) > n_held + 1, 1.0)
+        time.sleep(0.1)
+        late = [f for _, f in list(emulator.accepted)[n_held + 1:]]
+        with pytest.raises(ValueError, match="valid_until"):
+            link.send(NEUTRAL, valid_until=float("nan"))
+    assert n_held >= 5
+    assert late and all(not f.armed and f.pulses_us == (1800,) * 4 for f in late)
+    assert emulator.pulses_us == NEUTRAL
 
 
 def test_unplug_and_replug_reconnects_by_itself(emulator, tmp_path):

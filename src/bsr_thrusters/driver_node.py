@@ -46,8 +46,12 @@ Backends (``driver.backend``)
     :class:`bsr_thrusters.serial_link.SerialLink` (parameters ``serial.*``), armed while any
     thrust is non-zero. Every watchdog tick repeats the fresh command (or neutral, disarmed),
     so ``driver.cmd_timeout_s`` decides when the thrusters stop and the firmware's own
-    watchdog only acts when this process or the link dies. If the serial module is not part
-    of the build the node refuses ``serial`` saying so.
+    watchdog only acts when this process or the link dies. The link's I/O thread also holds
+    each command until that timeout (``SerialLink.send``'s ``valid_until``): while this
+    node's thread is held up it writes the command again every ``serial.repeat_s``, and
+    disarmed once the wrench's ``cmd_timeout_s`` has passed on the steady clock, so a stalled
+    callback neither trips the firmware watchdog nor extends the thrust. If the serial module
+    is not part of the build the node refuses ``serial`` saying so.
 """
 
 from __future__ import annotations
@@ -240,11 +244,19 @@ class DriverNode(Node):
             self._pub_applied.publish(applied)
 
     def _send_link(self, pulses: np.ndarray, thrusts: np.ndarray) -> None:
-        """Hand the pulses to the serial link (if any), armed while a thrust is non-zero."""
+        """Hand the pulses to the serial link (if any), armed while a thrust is non-zero.
+
+        The link holds them (writes them again while this thread is held up) until the
+        wrench's ``cmd_timeout_s`` runs out on the steady clock, then disarmed; neutral is
+        held until the next command."""
         if self._link is None:
             return
+        armed = bool(np.any(thrusts != 0.0))
+        until = math.inf
+        if armed and self._active and self._cmd_at is not None:
+            until = self._cmd_at + self.settings.cmd_timeout_s
         try:
-            self._link.send([int(p) for p in pulses], armed=bool(np.any(thrusts != 0.0)))
+            self._link.send([int(p) for p in pulses], armed=armed, valid_until=until)
         except ValueError as exc:  # ProtocolError: pulses outside the protocol's range
             self.link_refused += 1
             self.get_logger().error(f"serial link refused pulses {pulses.tolist()}: {exc}",
@@ -417,7 +429,10 @@ class DriverNode(Node):
             st = self._link.stats()
             values.update({"link_state": st.state.value, "frames_sent": st.frames_sent,
                            "link_errors": st.write_errors, "link_last_error": st.last_error,
-                           "link_refused": self.link_refused})
+                           "link_refused": self.link_refused,
+                           # frames the link wrote on its own while this node's thread was
+                           # held up, and held commands it had to disarm at their deadline
+                           "link_repeated": st.repeated, "link_expired": st.expired})
             if st.state.value != "up" and level == "OK":
                 level = "WARN"
         return make_diagnostic_status(self.get_fully_qualified_name(), level, self._reason,

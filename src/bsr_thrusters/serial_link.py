@@ -8,9 +8,17 @@ The caller's :meth:`SerialLink.send` never blocks: it validates the command, sto
 the *latest* command and wakes the I/O thread, which writes it. If a newer command
 arrives before the older one was written the older one is dropped (counted as
 ``superseded``); commands are never queued, and nothing given to ``send`` while the link is
-down is sent later (``dropped_link_down``), so a reconnect never replays stale thrust. The
-link does not repeat commands on its own either: when the caller stops sending, the
-firmware watchdog brings the thrusters to neutral.
+down is sent later (``dropped_link_down``), so a reconnect never replays stale thrust.
+
+A command sent with ``valid_until`` (a ``time.monotonic()`` deadline) is *held*: when no
+frame has been written for ``serial.repeat_s``, the I/O thread writes it again, until the
+deadline; from then on it writes the same frame disarmed (every ESC neutral), again every
+``repeat_s``, until the caller sends anew. The firmware stays fed while the caller's thread
+is held up (a callback or a DDS call that takes longer than the firmware watchdog), and the
+thrust still ends at the caller's deadline on the steady clock, whether or not the caller
+runs then. A command sent without ``valid_until`` is written once, and when the caller
+stops sending the firmware watchdog brings the thrusters to neutral; so it does when the
+whole process dies. A reconnect forgets the held command too.
 
 Link states (:class:`LinkState`): ``DOWN`` (port closed), ``OPEN`` (port open, no status
 within ``status_timeout_s``), ``UP`` (port open and a fresh status).
@@ -21,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import math
 import os
 import select
 import threading
@@ -58,6 +67,9 @@ SERIAL_PARAMS: tuple[Param, ...] = (
           "younger than this [s]", lo=0.05, hi=60.0),
     Param("serial.write_timeout_s", 0.05, "longest a frame write may take before the port is "
           "declared failed [s]", lo=0.001, hi=5.0),
+    Param("serial.repeat_s", 0.05, "a held command (sent with a validity deadline) is "
+          "written again after this long without a frame, disarmed once its deadline passed; "
+          "below the firmware watchdog (150 ms) [s]", lo=0.005, hi=1.0),
 )
 
 
@@ -70,11 +82,12 @@ class SerialSettings:
     reconnect_s: float = 0.2
     status_timeout_s: float = 0.5
     write_timeout_s: float = 0.05
+    repeat_s: float = 0.05
 
     def __post_init__(self) -> None:
         validate(SERIAL_PARAMS, {f"serial.{k}": getattr(self, k) for k in (
-            "port", "baud", "reconnect_s", "status_timeout_s", "write_timeout_s")},
-            where="SerialSettings")
+            "port", "baud", "reconnect_s", "status_timeout_s", "write_timeout_s",
+            "repeat_s")}, where="SerialSettings")
 
     @classmethod
     def from_flat(cls, values: Mapping[str, Any], where: str = "") -> SerialSettings:
@@ -111,6 +124,11 @@ class LinkStats:
         Port failures (read/write error, disappearance).
     write_errors : int
         Writes that failed or timed out.
+    repeated : int
+        Held commands written again by the link (``frames_sent`` counts them too).
+    expired : int
+        Held commands whose deadline passed before the caller sent another: from then on
+        the link wrote them disarmed.
     status_received : int
         Status frames decoded.
     last_status : StatusFrame or None
@@ -129,6 +147,8 @@ class LinkStats:
     connects: int = 0
     disconnects: int = 0
     write_errors: int = 0
+    repeated: int = 0
+    expired: int = 0
     status_received: int = 0
     last_status: StatusFrame | None = None
     status_age_s: float = float("inf")
@@ -150,6 +170,9 @@ class SerialLink:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._pending: CommandFrame | None = None
+        # the held command, its deadline [time.monotonic() s] and whether it expired
+        self._held: tuple[CommandFrame, float] | None = None
+        self._written_at = -math.inf  # time.monotonic() of the last frame written
         self._seq = 0
         self._open = False
         self._stats = LinkStats(state=LinkState.DOWN)
@@ -188,7 +211,7 @@ class SerialLink:
 
     # ------------------------------------------------------------------ caller API
     def send(self, pulses_us: Sequence[int], servo_deg: Sequence[float] | None = None,
-             armed: bool = False) -> bool:
+             armed: bool = False, valid_until: float | None = None) -> bool:
         """Hand the latest command to the I/O thread; never blocks.
 
         Parameters
@@ -199,6 +222,11 @@ class SerialLink:
             Servo angles [deg], unit-major (default all 0).
         armed : bool
             ``False`` makes the firmware hold every ESC at neutral.
+        valid_until : float, optional
+            Hold the command until this ``time.monotonic()`` time [s] (``math.inf``: until
+            the next ``send``): the link writes it again whenever ``serial.repeat_s`` passed
+            without a frame, and disarmed once the time has passed. Default: write it once,
+            and stop holding what an earlier ``send`` held.
 
         Returns
         -------
@@ -216,6 +244,9 @@ class SerialLink:
         if len(tuple(pulses_us)) != N_THRUSTERS:
             raise ProtocolError(f"pulses_us must have {N_THRUSTERS} elements")
         cmd = CommandFrame(0, tuple(pulses_us), servo, bool(armed))  # validates; seq at write
+        if valid_until is not None and not (isinstance(valid_until, (int, float))
+                                            and not math.isnan(valid_until)):
+            raise ValueError(f"valid_until must be a time [s] or inf, got {valid_until!r}")
         with self._lock:
             if not self._open:
                 self._stats.dropped_link_down += 1
@@ -223,6 +254,7 @@ class SerialLink:
             if self._pending is not None:
                 self._stats.superseded += 1
             self._pending = cmd
+            self._held = None if valid_until is None else (cmd, float(valid_until))
         self._wake()
         return True
 
@@ -241,7 +273,8 @@ class SerialLink:
                 state=self._state_locked(now), frames_sent=s.frames_sent,
                 superseded=s.superseded, dropped_link_down=s.dropped_link_down,
                 connects=s.connects, disconnects=s.disconnects, write_errors=s.write_errors,
-                status_received=s.status_received, last_status=s.last_status,
+                repeated=s.repeated, expired=s.expired, status_received=s.status_received,
+                last_status=s.last_status,
                 status_age_s=(now - self._status_t) if self._status_t is not None
                 else float("inf"),
                 last_error=s.last_error, rx=DecoderCounters(**self._decoder.counters.as_dict()))
@@ -308,6 +341,7 @@ class SerialLink:
         with self._changed:
             self._open = True
             self._pending = None
+            self._held = None
             self._status_t = None
             self._decoder.reset_sequence()
             self._stats.connects += 1
@@ -320,20 +354,46 @@ class SerialLink:
         with self._changed:
             self._open = False
             self._pending = None
+            self._held = None
             self._status_t = None
             self._stats.disconnects += 1
             self._stats.last_error = str(exc)
             self._changed.notify_all()
 
+    def _next_frame_locked(self, now: float) -> CommandFrame | None:
+        """What to write now: the held command disarmed if its deadline passed (written at
+        once, in place of a pending copy of it), else the pending command, else the held one
+        again if ``repeat_s`` passed without a frame; None for nothing."""
+        cmd, self._pending = self._pending, None
+        held = self._held
+        if held is not None and held[0].armed and now >= held[1]:
+            self._stats.expired += 1
+            if cmd is None:
+                self._stats.repeated += 1
+            cmd = dataclasses.replace(held[0], armed=False)
+            self._held = (cmd, math.inf)
+            return cmd
+        if cmd is None and held is not None and now - self._written_at >= self.settings.repeat_s:
+            self._stats.repeated += 1
+            cmd = held[0]
+        return cmd
+
     def _serve(self, port: serial.Serial) -> None:
-        """One select round: write the pending command, read what arrived."""
+        """One select round: write the pending (or a held) command, read what arrived."""
         fd = port.fileno()
-        ready, _, _ = select.select([fd, self._wake_r], [], [], 0.05)
+        timeout = 0.05
+        with self._lock:
+            if self._held is not None:  # wake up when the next repeat or the deadline is due
+                due = self._written_at + self.settings.repeat_s
+                if self._held[0].armed:
+                    due = min(due, self._held[1])
+                timeout = min(timeout, max(due - time.monotonic(), 0.0))
+        ready, _, _ = select.select([fd, self._wake_r], [], [], timeout)
         if self._wake_r in ready:
             with contextlib.suppress(BlockingIOError):
                 os.read(self._wake_r, 4096)
         with self._lock:
-            cmd, self._pending = self._pending, None
+            cmd = self._next_frame_locked(time.monotonic())
             if cmd is not None:
                 cmd = dataclasses.replace(cmd, seq=self._seq)
                 self._seq = (self._seq + 1) & 0xFFFF
@@ -351,6 +411,7 @@ class SerialLink:
                 raise serial.SerialException(f"short write ({n} of {len(data)} bytes)")
             with self._lock:
                 self._stats.frames_sent += 1
+                self._written_at = time.monotonic()
         if fd in ready:
             data = port.read(4096)  # raises SerialException when the device vanished
             if data:
