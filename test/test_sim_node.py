@@ -390,8 +390,12 @@ def test_lockstep_fails_when_nobody_answers_at_start(ros_domain, node_procs, tmp
 
 def test_lockstep_first_step_waits_for_the_settle_time(ros_domain, node_procs, tmp_path):
     """With ``sim.start_settle_s`` the answers to the republished t_0 measurements do not
-    start the run before that long after the node's start; the first answer after it does."""
-    settle = 2.5
+    start the run before that long after the node's start; the first answer after it does.
+    The settle time is longer than Fast DDS's first periodic announcement (3 s after a
+    participant's creation), which matches the test's client with the simulator when their
+    first announcements missed each other: t_0 then arrived 3.1 s after the ready line once,
+    when 2.5 s of settle time left 1.5 s for it."""
+    settle = 6.0
     proc = start_sim(node_procs, tmp_path, {"start_settle_s": settle, "start_republish_s": 0.1,
                                             "duration_s": 0.25, "lockstep_timeout_s": 20.0})
     ready = time.monotonic()  # the node printed its ready line after its start
