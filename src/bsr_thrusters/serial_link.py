@@ -170,7 +170,7 @@ class SerialLink:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._pending: CommandFrame | None = None
-        # the held command, its deadline [time.monotonic() s] and whether it expired
+        # the held command and its deadline [time.monotonic() s] (inf: until the next send)
         self._held: tuple[CommandFrame, float] | None = None
         self._written_at = -math.inf  # time.monotonic() of the last frame written
         self._seq = 0
