@@ -36,6 +36,7 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+from statistics import median
 
 from bsr_ros.procs import DomainLease
 
@@ -86,11 +87,6 @@ def _launch(domain: int, *args: str, fifo: bool = False) -> dict:
     return run
 
 
-def _median(values: list[float]) -> float:
-    v = sorted(values)
-    return v[len(v) // 2] if len(v) % 2 else 0.5 * (v[len(v) // 2 - 1] + v[len(v) // 2])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0, help="real-time run length [s]")
@@ -118,20 +114,20 @@ def main() -> None:
                         ("  the same, loop under SCHED_FIFO", fifos)):
         speeds = [r["timing"]["sim_per_wall"] for r in runs]
         same = all(r["mse"] == lock["mse"] for r in runs)
-        print(f"{label:<34}{_median(speeds):>12.2f}  "
+        print(f"{label:<34}{median(speeds):>12.2f}  "
               f"pool square 0.2 m/s, {lock['duration_s']:.0f} s, {len(runs)} runs "
               f"({', '.join(f'{v:.2f}' for v in speeds)}, in run order), MSE "
               f"{[round(v, 4) for v in lock['mse']]}"
               f"{' in every run' if same else ' (runs differ!)'}")
         print(f"{'  CPU stolen by the host, median':<34}"
-              f"{100 * _median([r['steal'] for r in runs]):>11.1f}%  "
+              f"{100 * median([r['steal'] for r in runs]):>11.1f}%  "
               f"({', '.join(f'{100 * v:.1f}' for v in (r['steal'] for r in runs))} %)")
     if floors:
         ratio = [r["timing"]["sim_per_wall"] / f for r, f in zip(locks, floors, strict=True)]
-        print(f"{'ring floor [x], median':<34}{_median(floors):>12.2f}  "
+        print(f"{'ring floor [x], median':<34}{median(floors):>12.2f}  "
               f"bench/rclpy_floor.py --hops 4 --image before each default run "
               f"({', '.join(f'{v:.2f}' for v in floors)})")
-        print(f"{'  lockstep / floor, median':<34}{_median(ratio):>12.2f}  "
+        print(f"{'  lockstep / floor, median':<34}{median(ratio):>12.2f}  "
               f"({', '.join(f'{v:.2f}' for v in ratio)}): the code's share, machine aside")
     t = rt["timing"]
     st = t.get("steady") or {}

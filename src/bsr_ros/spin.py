@@ -134,6 +134,7 @@ class LeanSpinner:
         self._cold_due = -math.inf  # the first wait serves everything
         self._event_handler = EventHandler
         # what adding a destroyed entity's handle raises (its pointer is null by then)
+        self._invalid_handle = InvalidHandle
         self._destroyed = (InvalidHandle, _rclpy.RCLError)
         self._ros_time = ClockType.ROS_TIME
         self._time_source = TimeSource
@@ -244,15 +245,13 @@ class LeanSpinner:
     def _take_latest(self, lazy: tuple) -> int:
         """Take the newest message of each lazy subscription (dropping older ones) and run
         its callback; how many ran."""
-        from rclpy.exceptions import InvalidHandle
-
         served = 0
         for s in lazy:
             last = None
             try:
                 while (got := s.handle.take_message(s.msg_type, s.raw)) is not None:
                     last = got
-            except InvalidHandle:
+            except self._invalid_handle:
                 continue
             if last is not None:
                 _run(s.callback, last[0])
